@@ -1,0 +1,112 @@
+"""The `lift3d` command line. Every `--json` output is one JSON object on the last line of stdout; logs go to stderr."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from pathlib import Path
+
+from lift_core.config import ConfigError, RenderSettings, TrajectorySettings, load_config, validate_settings
+
+
+class UsageError(ValueError):
+    """A command-line argument is wrong; the message says which and how to fix it."""
+
+
+def _emit(payload: dict, as_json: bool) -> None:
+    if as_json:
+        print(json.dumps(payload, separators=(",", ":")))
+    else:
+        for key, value in payload.items():
+            print(f"{key}: {value}")
+
+
+def _trajectory(args) -> TrajectorySettings:
+    if getattr(args, "config", None):
+        return load_config(args.config).trajectory
+    return validate_settings(TrajectorySettings, args.preset, f"--preset {args.preset}")
+
+
+def cmd_plan(args) -> int:
+    from lift_core.trajectory import plan_trajectory
+
+    plan = plan_trajectory(_trajectory(args))
+    _emit(plan.summary(), args.json)
+    return 0
+
+
+def cmd_synth(args) -> int:
+    import cv2
+    import numpy as np
+
+    from lift_core.config import SceneSettings
+    from lift_core.evaluation.colmap import write_colmap_text
+    from lift_core.synthetic import default_intrinsics, make_scene, render
+    from lift_core.trajectory import plan_trajectory
+
+    out = Path(args.out)
+    if (out / "images").is_dir() and any((out / "images").iterdir()) and not args.overwrite:
+        raise UsageError(f"--out {out}: already holds images; choose another folder or pass --overwrite")
+    settings = validate_settings(RenderSettings, {"width": args.size, "height": args.size}, "--size")
+    scene = make_scene(validate_settings(SceneSettings, {"seed": args.scene}, "--scene"))
+    plan = plan_trajectory(validate_settings(TrajectorySettings, args.plan, f"--plan {args.plan}"))
+    K = default_intrinsics(settings)
+    (out / "images").mkdir(parents=True, exist_ok=True)
+    (out / "depth").mkdir(exist_ok=True)
+    names = []
+    start = time.perf_counter()
+    for v in range(plan.num_views):
+        view = render(scene, plan.c2w[v], K, settings)
+        name = f"{v:04d}.png"
+        cv2.imwrite(str(out / "images" / name), cv2.cvtColor(view.rgb, cv2.COLOR_RGB2BGR))
+        np.save(out / "depth" / f"{v:04d}.npy", view.depth)
+        names.append(name)
+    write_colmap_text(out / "sparse" / "0", names, plan.c2w, K, settings.width, settings.height)
+    meta = {
+        "scene": args.scene,
+        "views": plan.num_views,
+        "size": [settings.width, settings.height],
+        "plan": plan.summary(),
+        "depth": "z-depth float32 .npy, 0 = invalid",
+        "stamps": plan.stamps.tolist(),
+        "clip_of_view": list(plan.clip_of_view),
+    }
+    (out / "scene.json").write_text(json.dumps(meta, indent=1))
+    _emit({"out": str(out), "views": plan.num_views, "seconds": round(time.perf_counter() - start, 3)}, args.json)
+    return 0
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog="lift3d", description="LiftImage3D as a workflow: one image to 3D Gaussians.")
+    sub = parser.add_subparsers(dest="command", required=True)
+
+    p = sub.add_parser("plan", help="print the articulated trajectory plan's summary")
+    p.add_argument("--preset", default="official", help="trajectory preset (official, small, tiny)")
+    p.add_argument("--config", help="take the trajectory from this config (YAML path or preset name)")
+    p.add_argument("--json", action="store_true", help="print one JSON object")
+    p.set_defaults(func=cmd_plan)
+
+    p = sub.add_parser("synth", help="write a synthetic ground-truth scene (images, depth, COLMAP text cameras)")
+    p.add_argument("--scene", type=int, default=0, help="scene number (its seed)")
+    p.add_argument("--out", required=True, help="output folder")
+    p.add_argument("--plan", default="tiny", help="trajectory preset whose views are rendered")
+    p.add_argument("--size", type=int, default=256, help="square image size in pixels")
+    p.add_argument("--overwrite", action="store_true", help="replace images already in --out")
+    p.add_argument("--json", action="store_true")
+    p.set_defaults(func=cmd_synth)
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    try:
+        return args.func(args)
+    except (ConfigError, UsageError, FileNotFoundError) as exc:
+        print(f"lift3d {args.command}: error: {exc}", file=sys.stderr)
+        return 2
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,208 @@
+"""Pydantic settings for every stage, YAML loading with errors that name file, key and allowed values, and digests.
+
+Every settings model is frozen and forbids unknown keys; its defaults are documented beside each field. A stage's
+settings digest (`settings_digest`) is what cache keys are built from, so it is stable across runs and machines.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+from pathlib import Path
+from typing import Any, Literal
+
+import yaml
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
+
+
+class ConfigError(ValueError):
+    """A settings file or value a user wrote is wrong; the message names the file, the key and what is allowed."""
+
+
+class Settings(BaseModel):
+    """Base of all settings: immutable, unknown keys rejected."""
+
+    model_config = ConfigDict(frozen=True, extra="forbid")
+
+
+# --- stage 1: articulated trajectory -----------------------------------------------------------------------------
+
+DirectionName = Literal["left", "right", "up", "down"]
+OPPOSITE: dict[str, str] = {"left": "right", "right": "left", "up": "down", "down": "up"}
+
+
+class DirectionSettings(Settings):
+    """One direction of the articulated trajectory and how the camera moves along it."""
+
+    name: DirectionName
+    motion: Literal["orbit", "translate"] = Field(
+        description="orbit: rotate about a pivot `pivot_distance` ahead of the anchor (yaw for left/right, pitch for "
+        "up/down), the camera keeps looking at the pivot; translate: move sideways without rotating"
+    )
+    step: float = Field(gt=0, description="motion per frame: degrees for orbit, scene units for translate")
+    start: float = Field(
+        default=0.0,
+        ge=0,
+        description="value of frame 0 in the published camera files (MotionCtrl RT); the plan's geometry is relative "
+        "to the anchor, so frame k moves k * step from it whatever the start",
+    )
+    pivot_distance: float = Field(default=0.8, gt=0, description="orbit pivot distance ahead of the anchor camera")
+
+
+class TrajectorySettings(Settings):
+    """The articulated trajectory: a tree of clips, one per direction per level (DESIGN.md section 1).
+
+    In YAML either a preset name (`trajectory: official`) or a mapping, optionally starting from a preset
+    (`trajectory: {preset: official, frames_per_clip: 8}`). Presets are listed in `TRAJECTORY_PRESETS`.
+    """
+
+    directions: tuple[DirectionSettings, ...] = Field(min_length=1, max_length=4)
+    frames_per_clip: int = Field(default=16, ge=2, le=128, description="frames per clip, frame 0 being its anchor")
+    levels: int = Field(default=2, ge=1, le=4, description="levels of chained clips (paper and published code: 2)")
+    skip_backtracking: bool = Field(default=True, description="skip a clip that undoes its parent (left then right)")
+
+    @model_validator(mode="before")
+    @classmethod
+    def _expand_preset(cls, data: Any) -> Any:
+        if isinstance(data, str):
+            data = {"preset": data}
+        if isinstance(data, dict) and "preset" in data:
+            data = dict(data)
+            name = data.pop("preset")
+            if name not in TRAJECTORY_PRESETS:
+                raise ValueError(f"unknown trajectory preset {name!r}; allowed: {', '.join(sorted(TRAJECTORY_PRESETS))}")
+            data = {**TRAJECTORY_PRESETS[name], **data}
+        return data
+
+    @model_validator(mode="after")
+    def _unique_directions(self) -> "TrajectorySettings":
+        names = [d.name for d in self.directions]
+        if len(set(names)) != len(names):
+            raise ValueError(f"directions must be distinct, got {names}")
+        return self
+
+
+_OFFICIAL_DIRECTIONS = (
+    {"name": "left", "motion": "orbit", "step": 5.625, "pivot_distance": 0.8},
+    {"name": "right", "motion": "orbit", "step": 5.625, "pivot_distance": 0.8},
+    {"name": "up", "motion": "translate", "start": 0.2, "step": 0.0875},
+    {"name": "down", "motion": "translate", "start": 0.2, "step": 0.0875},
+)
+
+TRAJECTORY_PRESETS: dict[str, dict[str, Any]] = {
+    # The published code's plan: 16 frames a clip, 2 levels, back-tracking skipped -> 16 clips, 241 views.
+    "official": {"directions": _OFFICIAL_DIRECTIONS, "frames_per_clip": 16, "levels": 2, "skip_backtracking": True},
+    # The official plan scaled down (same per-frame steps) for CPU registration benchmarks: 16 clips, 113 views.
+    "small": {"directions": _OFFICIAL_DIRECTIONS, "frames_per_clip": 8, "levels": 2, "skip_backtracking": True},
+    # 4 clips of 4 frames, one level: 13 views; for demos and fast tests.
+    "tiny": {"directions": _OFFICIAL_DIRECTIONS, "frames_per_clip": 4, "levels": 1, "skip_backtracking": True},
+}
+
+
+# --- synthetic ground truth --------------------------------------------------------------------------------------
+
+class SceneSettings(Settings):
+    """A procedural ground-truth scene: a textured room with boxes and spheres, all drawn from one seed."""
+
+    seed: int = Field(default=0, ge=0, description="scene number: geometry, colours and textures follow from it")
+    num_objects: int = Field(default=6, ge=0, le=32, description="boxes and spheres standing in the room")
+    room_half_extent: float = Field(default=5.0, gt=1.0, description="half width of the room around the input camera")
+    texture_scale: float = Field(default=1.0, gt=0, description="multiplies every texture frequency")
+
+
+class RenderSettings(Settings):
+    """Resolution and lens of rendered (synthetic) views."""
+
+    width: int = Field(default=256, ge=16, le=4096)
+    height: int = Field(default=256, ge=16, le=4096)
+    fov_x_deg: float = Field(default=60.0, gt=5, lt=170, description="horizontal field of view")
+    supersample: int = Field(default=2, ge=1, le=4, description="RGB samples per pixel side (box-filtered)")
+
+
+class DistortionSettings(Settings):
+    """LVDM-like per-frame corruptions injected by the oracle generator; all zero at the input view's stamp (0, 0).
+
+    Magnitudes grow linearly with the frame's stamp distance |(t_i, t_j)| from the input view.
+    """
+
+    displacement_px: float = Field(default=0.0, ge=0, description="peak displacement in pixels at stamp distance 1")
+    displacement_cells: int = Field(default=3, ge=1, le=32, description="smoothness: grid cells across the image")
+    color_shift: float = Field(default=0.0, ge=0, le=0.5, description="std of per-channel gain/offset at distance 1")
+    blur_sigma_px: float = Field(default=0.0, ge=0, le=10, description="Gaussian blur sigma at distance 1")
+    seed: int = Field(default=0, ge=0)
+
+
+# --- the whole configuration ---------------------------------------------------------------------------------------
+
+class LiftConfig(Settings):
+    """All settings of one lift run; each field is one stage's settings, digested separately for caching."""
+
+    name: str = Field(default="custom", description="preset name, for reports")
+    trajectory: TrajectorySettings = Field(default_factory=lambda: TrajectorySettings.model_validate("official"))
+    render: RenderSettings = Field(default_factory=RenderSettings)
+    scene: SceneSettings = Field(default_factory=SceneSettings)
+    distortion: DistortionSettings = Field(default_factory=DistortionSettings)
+
+
+CONFIG_DIR = Path(__file__).resolve().parent.parent / "configs"
+
+
+def preset_names() -> list[str]:
+    """Return the names of the YAML presets shipped in configs/."""
+    return sorted(p.stem for p in CONFIG_DIR.glob("*.yaml"))
+
+
+def _describe(error: dict[str, Any], model: type[BaseModel]) -> str:
+    key = ".".join(str(p) for p in error["loc"])
+    message = error["msg"].removeprefix("Value error, ")
+    if not key:
+        return message
+    if error["type"] == "extra_forbidden":
+        parent = model
+        for part in error["loc"][:-1]:
+            field = parent.model_fields.get(str(part)) if isinstance(part, str) else None
+            ann = getattr(field, "annotation", None) if field else None
+            parent = ann if isinstance(ann, type) and issubclass(ann, BaseModel) else None
+            if parent is None:
+                break
+        allowed = f"; allowed keys: {', '.join(parent.model_fields)}" if parent is not None else ""
+        return f"unknown key '{key}'{allowed}"
+    return f"key '{key}': {message} (got {error.get('input')!r})"
+
+
+def validate_settings(model: type[BaseModel], data: Any, source: str) -> BaseModel:
+    """Validate `data` as `model`; on failure raise ConfigError naming `source`, each bad key and what is allowed."""
+    try:
+        return model.model_validate(data)
+    except ValidationError as exc:
+        lines = [_describe(e, model) for e in exc.errors()]
+        raise ConfigError(f"{source}: invalid settings\n  " + "\n  ".join(lines)) from None
+
+
+def load_config(source: str | Path) -> LiftConfig:
+    """Return the LiftConfig of a YAML file path or of a preset name in configs/ (e.g. `cpu-small`)."""
+    path = Path(source)
+    if not path.suffix:
+        path = CONFIG_DIR / f"{source}.yaml"
+        if not path.is_file():
+            raise ConfigError(f"unknown config preset {str(source)!r}; allowed: {', '.join(preset_names())}, or a YAML path")
+    if not path.is_file():
+        raise ConfigError(f"{path}: config file not found; pass an existing YAML file or a preset name")
+    try:
+        data = yaml.safe_load(path.read_text()) or {}
+    except yaml.YAMLError as exc:
+        raise ConfigError(f"{path}: not valid YAML: {exc}") from None
+    if not isinstance(data, dict):
+        raise ConfigError(f"{path}: the top level must be a mapping of stage names to settings")
+    data.setdefault("name", path.stem)
+    return validate_settings(LiftConfig, data, str(path))
+
+
+def settings_digest(settings: BaseModel) -> str:
+    """Return a stable 16-hex-digit digest of a settings object (its class name and canonical JSON values)."""
+    payload = json.dumps(
+        {"type": type(settings).__name__, "values": settings.model_dump(mode="json")},
+        sort_keys=True,
+        separators=(",", ":"),
+    )
+    return hashlib.sha256(payload.encode()).hexdigest()[:16]

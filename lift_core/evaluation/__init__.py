@@ -1,0 +1,1 @@
+"""Dataset readers, the single-view evaluation protocol and metrics."""

@@ -1,0 +1,121 @@
+"""COLMAP text models: read and write cameras.txt / images.txt / points3D.txt, with cameras in the internal convention."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from lift_core.cameras import c2w_to_colmap, colmap_to_c2w, intrinsics
+
+# Parameter counts of COLMAP's camera models (colmap/src/colmap/sensor/models.h).
+CAMERA_MODEL_PARAMS = {
+    "SIMPLE_PINHOLE": 3, "PINHOLE": 4, "SIMPLE_RADIAL": 4, "RADIAL": 5, "OPENCV": 8, "OPENCV_FISHEYE": 8,
+    "FULL_OPENCV": 12, "FOV": 5, "SIMPLE_RADIAL_FISHEYE": 4, "RADIAL_FISHEYE": 5, "THIN_PRISM_FISHEYE": 12,
+}
+
+
+class ColmapError(ValueError):
+    """A COLMAP model on disk is missing or malformed; the message names the file and line."""
+
+
+@dataclass(frozen=True)
+class ColmapCamera:
+    id: int
+    model: str
+    width: int
+    height: int
+    params: tuple[float, ...]
+
+    def K(self) -> np.ndarray:
+        """Return the pinhole part of the camera as K [3, 3] (COLMAP's pixel-centre-at-0.5 convention, unchanged)."""
+        p = self.params
+        if self.model in ("SIMPLE_PINHOLE", "SIMPLE_RADIAL", "RADIAL", "FOV", "SIMPLE_RADIAL_FISHEYE", "RADIAL_FISHEYE"):
+            return intrinsics(p[0], p[0], p[1], p[2])
+        return intrinsics(p[0], p[1], p[2], p[3])
+
+
+@dataclass(frozen=True)
+class ColmapImage:
+    id: int
+    c2w: np.ndarray   # [4, 4] OpenCV camera-to-world
+    camera_id: int
+    name: str
+
+
+@dataclass(frozen=True)
+class ColmapModel:
+    cameras: dict[int, ColmapCamera]
+    images: list[ColmapImage]   # sorted by name
+
+
+def _data_lines(path: Path):
+    if not path.is_file():
+        raise ColmapError(f"{path}: file not found; a COLMAP text model needs cameras.txt, images.txt, points3D.txt")
+    for number, line in enumerate(path.read_text().splitlines(), start=1):
+        if line.strip() and not line.lstrip().startswith("#"):
+            yield number, line.split()
+
+
+def read_colmap_text(model_dir: str | Path) -> ColmapModel:
+    """Read a COLMAP text model folder; return its cameras and images (poses as OpenCV c2w), images sorted by name."""
+    model_dir = Path(model_dir)
+    cameras: dict[int, ColmapCamera] = {}
+    for number, parts in _data_lines(model_dir / "cameras.txt"):
+        try:
+            cam_id, model, width, height = int(parts[0]), parts[1], int(parts[2]), int(parts[3])
+            params = tuple(float(x) for x in parts[4:])
+        except (ValueError, IndexError):
+            raise ColmapError(f"{model_dir / 'cameras.txt'}:{number}: expected 'ID MODEL WIDTH HEIGHT PARAMS...'") from None
+        if model not in CAMERA_MODEL_PARAMS:
+            raise ColmapError(f"{model_dir / 'cameras.txt'}:{number}: unknown camera model {model!r}")
+        if len(params) != CAMERA_MODEL_PARAMS[model]:
+            raise ColmapError(
+                f"{model_dir / 'cameras.txt'}:{number}: {model} takes {CAMERA_MODEL_PARAMS[model]} params, got {len(params)}"
+            )
+        cameras[cam_id] = ColmapCamera(cam_id, model, width, height, params)
+    images: list[ColmapImage] = []
+    # images.txt alternates a pose line and a 2-D points line; the points line may be empty, so parse by content.
+    lines = (model_dir / "images.txt")
+    if not lines.is_file():
+        raise ColmapError(f"{lines}: file not found")
+    raw = [ln for ln in lines.read_text().splitlines() if not ln.lstrip().startswith("#")]
+    i = 0
+    while i < len(raw):
+        parts = raw[i].split()
+        if not parts:
+            i += 1
+            continue
+        try:
+            image_id = int(parts[0])
+            q = np.array([float(x) for x in parts[1:5]])
+            t = np.array([float(x) for x in parts[5:8]])
+            camera_id = int(parts[8])
+            name = " ".join(parts[9:])
+        except (ValueError, IndexError):
+            raise ColmapError(f"{lines}: malformed image line {raw[i]!r}") from None
+        if camera_id not in cameras:
+            raise ColmapError(f"{lines}: image {name!r} names camera {camera_id}, which cameras.txt lacks")
+        images.append(ColmapImage(image_id, colmap_to_c2w(q, t), camera_id, name))
+        i += 2
+    return ColmapModel(cameras, sorted(images, key=lambda im: im.name))
+
+
+def write_colmap_text(model_dir: str | Path, names: list[str], c2w: np.ndarray, K: np.ndarray, width: int, height: int):
+    """Write a PINHOLE COLMAP text model (one camera per image, no points) for poses c2w [N, 4, 4] and K [N or 1, 3, 3]."""
+    model_dir = Path(model_dir)
+    model_dir.mkdir(parents=True, exist_ok=True)
+    K = np.broadcast_to(np.asarray(K, dtype=np.float64), (len(names), 3, 3))
+    cam_lines = ["# CAMERA_ID, MODEL, WIDTH, HEIGHT, PARAMS[]"]
+    img_lines = ["# IMAGE_ID, QW, QX, QY, QZ, TX, TY, TZ, CAMERA_ID, NAME", "# (no 2D points)"]
+    qvec, tvec = c2w_to_colmap(np.asarray(c2w))
+    for i, name in enumerate(names, start=1):
+        k = K[i - 1]
+        cam_lines.append(f"{i} PINHOLE {width} {height} {k[0, 0]:.10f} {k[1, 1]:.10f} {k[0, 2]:.10f} {k[1, 2]:.10f}")
+        q, t = qvec[i - 1], tvec[i - 1]
+        img_lines.append(f"{i} " + " ".join(f"{x:.12f}" for x in (*q, *t)) + f" {i} {name}")
+        img_lines.append("")
+    (model_dir / "cameras.txt").write_text("\n".join(cam_lines) + "\n")
+    (model_dir / "images.txt").write_text("\n".join(img_lines) + "\n")
+    (model_dir / "points3D.txt").write_text("# no points\n")

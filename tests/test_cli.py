@@ -1,0 +1,44 @@
+"""The `lift3d plan` and `lift3d synth` commands: JSON on the last stdout line, files a COLMAP reader accepts."""
+
+import json
+
+import numpy as np
+
+from flows.cli import main
+from lift_core.evaluation.colmap import read_colmap_text
+
+
+def last_json(capsys):
+    out = capsys.readouterr().out.strip().splitlines()
+    return json.loads(out[-1])
+
+
+def test_plan_official_json(capsys):
+    assert main(["plan", "--preset", "official", "--json"]) == 0
+    s = last_json(capsys)
+    assert (s["clips"], s["views"], s["levels"], s["chain_pairs"]) == (16, 241, 2, 240)
+    assert s["directions"] == ["left", "right", "up", "down"]
+
+
+def test_plan_from_config_file(capsys):
+    assert main(["plan", "--config", "cpu-small", "--json"]) == 0
+    assert last_json(capsys)["views"] == 16 * 5 + 1
+
+
+def test_plan_bad_preset_is_an_error_with_choices(capsys):
+    assert main(["plan", "--preset", "nope", "--json"]) == 2
+    assert "allowed: official, small, tiny" in capsys.readouterr().err
+
+
+def test_synth_writes_images_depth_and_cameras(tmp_path, capsys):
+    out = tmp_path / "scene"
+    assert main(["synth", "--scene", "2", "--out", str(out), "--size", "64", "--json"]) == 0
+    assert last_json(capsys)["views"] == 13
+    model = read_colmap_text(out / "sparse" / "0")
+    assert len(model.images) == 13 and np.allclose(model.images[0].c2w, np.eye(4))
+    depth = np.load(out / "depth" / "0000.npy")
+    assert depth.shape == (64, 64) and depth.min() > 0
+    assert len(list((out / "images").glob("*.png"))) == 13
+    # A second run into the same folder must not overwrite what is there.
+    assert main(["synth", "--scene", "3", "--out", str(out), "--size", "64"]) == 2
+    assert "already holds images" in capsys.readouterr().err

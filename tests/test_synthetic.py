@@ -1,0 +1,98 @@
+"""Synthetic ground truth: analytic depth, multi-view consistency, determinism, and the oracle generator."""
+
+import numpy as np
+import pytest
+
+from lift_core.cameras import c2w_to_w2c, pixel_rays
+from lift_core.config import DistortionSettings, RenderSettings, SceneSettings, TrajectorySettings
+from lift_core.generation import run_plan
+from lift_core.generation.oracle import OracleGenerator, distort
+from lift_core.synthetic import default_intrinsics, make_scene, render
+from lift_core.trajectory import plan_trajectory
+
+RS = RenderSettings(width=128, height=96, supersample=1)
+
+
+def reproject_depth_error(a_depth, a_c2w, b_depth, b_c2w, K):
+    """Median relative error between A's depth carried into B and B's own depth, where A's points are visible in B."""
+    H, W = a_depth.shape
+    pts_cam = pixel_rays(K, W, H).reshape(-1, 3) * a_depth.reshape(-1, 1)
+    pts_world = pts_cam @ a_c2w[:3, :3].T + a_c2w[:3, 3]
+    w2c = c2w_to_w2c(b_c2w)
+    in_b = pts_world @ w2c[:3, :3].T + w2c[:3, 3]
+    z = in_b[:, 2]
+    uv = (in_b @ K.T)[:, :2] / z[:, None]
+    px = np.floor(uv).astype(int)
+    ok = (z > 0) & (px[:, 0] >= 0) & (px[:, 0] < W) & (px[:, 1] >= 0) & (px[:, 1] < H)
+    # Sample B's depth at the projected continuous location through its rays (inverse depth is linear on planes).
+    b_inv = 1.0 / b_depth
+    u, v = uv[ok, 0] - 0.5, uv[ok, 1] - 0.5
+    u0 = np.clip(np.floor(u).astype(int), 0, W - 2)
+    v0 = np.clip(np.floor(v).astype(int), 0, H - 2)
+    fu, fv = np.clip(u - u0, 0, 1), np.clip(v - v0, 0, 1)
+    inv = (b_inv[v0, u0] * (1 - fu) * (1 - fv) + b_inv[v0, u0 + 1] * fu * (1 - fv)
+           + b_inv[v0 + 1, u0] * (1 - fu) * fv + b_inv[v0 + 1, u0 + 1] * fu * fv)
+    rel = np.abs(z[ok] - 1.0 / inv) * inv
+    return float(np.median(rel)), ok.mean()
+
+
+def test_empty_room_depth_is_the_front_wall_distance():
+    scene = make_scene(SceneSettings(seed=4, num_objects=0))
+    view = render(scene, np.eye(4), default_intrinsics(RS), RS)
+    assert view.mask.all()
+    assert view.depth[RS.height // 2, RS.width // 2] == pytest.approx(scene.room_max[2], rel=1e-6)
+
+
+def test_depth_is_multi_view_consistent_along_the_plan():
+    scene = make_scene(SceneSettings(seed=1))
+    plan = plan_trajectory(TrajectorySettings.model_validate("small"))
+    K = default_intrinsics(RS)
+    for a, b in [(0, plan.clip("left").views[3]), (0, plan.clip("up").views[-1]), (plan.clip("right").views[-1], 0)]:
+        da = render(scene, plan.c2w[a], K, RS).depth
+        db = render(scene, plan.c2w[b], K, RS).depth
+        err, overlap = reproject_depth_error(da, plan.c2w[a], db, plan.c2w[b], K)
+        assert overlap > 0.3
+        assert err < 1e-3
+
+
+def test_renders_are_deterministic_and_seeded():
+    K = default_intrinsics(RS)
+    a = render(make_scene(SceneSettings(seed=2)), np.eye(4), K, RS)
+    b = render(make_scene(SceneSettings(seed=2)), np.eye(4), K, RS)
+    c = render(make_scene(SceneSettings(seed=3)), np.eye(4), K, RS)
+    assert np.array_equal(a.rgb, b.rgb) and np.array_equal(a.depth, b.depth)
+    assert np.abs(a.rgb.astype(int) - c.rgb.astype(int)).mean() > 10
+    assert a.rgb.std() > 20   # textured: matching needs contrast
+
+
+def test_distortion_is_zero_at_the_input_stamp_and_grows_with_distance():
+    scene = make_scene(SceneSettings(seed=1))
+    img = render(scene, np.eye(4), default_intrinsics(RS), RS).rgb
+    s = DistortionSettings(displacement_px=4.0, color_shift=0.05, blur_sigma_px=1.0, seed=3)
+    assert np.array_equal(distort(img, np.array([0.0, 0.0]), s, seed=1), img)
+    near = np.abs(distort(img, np.array([0.2, 0.0]), s, seed=1).astype(float) - img).mean()
+    far = np.abs(distort(img, np.array([1.0, 0.0]), s, seed=1).astype(float) - img).mean()
+    assert 0 < near < far
+    assert np.array_equal(distort(img, np.array([1.0, 0.0]), s, seed=1), distort(img, np.array([1.0, 0.0]), s, seed=1))
+
+
+def test_articulated_runner_with_oracle_chains_anchors_and_renders_truth():
+    scene = make_scene(SceneSettings(seed=5))
+    plan = plan_trajectory(TrajectorySettings.model_validate({"preset": "official", "frames_per_clip": 3}))
+    K = default_intrinsics(RS)
+    gen = OracleGenerator(scene, RS)
+    image = render(scene, np.eye(4), K, RS).rgb
+    calls = []
+    frames = run_plan(gen, plan, image, K, seed=0, on_clip=lambda clip, f: calls.append((clip.id, f[0].copy())))
+    assert len(calls) == len(plan.clips) == 16
+    for clip_id, first in calls:                 # each clip started from the frame its parent ended on
+        assert np.array_equal(first, frames[plan.clip(clip_id).anchor])
+    v = plan.clip("left/up").views[-1]
+    assert np.array_equal(frames[v], render(scene, plan.c2w[v], K, RS).rgb)
+
+
+def test_oracle_refuses_a_mismatched_anchor_size():
+    scene = make_scene(SceneSettings(seed=5))
+    plan = plan_trajectory(TrajectorySettings.model_validate("tiny"))
+    with pytest.raises(ValueError, match="set render.width/height"):
+        run_plan(OracleGenerator(scene, RS), plan, np.zeros((10, 10, 3), np.uint8), default_intrinsics(RS), 0)
