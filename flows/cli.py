@@ -78,6 +78,53 @@ def cmd_synth(args) -> int:
     return 0
 
 
+def cmd_bench_registration(args) -> int:
+    from lift_core.config import AlignmentSettings, LiftConfig, MatchingSettings
+    from lift_core.evaluation import registration as R
+
+    sources = [x for x in (args.synthetic is not None, args.colmap, args.llff) if x]
+    if len(sources) != 1:
+        raise UsageError("give exactly one scene source: --synthetic SEED, --colmap DIR or --llff DIR")
+    config = load_config(args.config) if args.config else LiftConfig()
+    if args.synthetic is not None:
+        trajectory = validate_settings(TrajectorySettings, args.plan, f"--plan {args.plan}")
+        scene = R.synthetic_source(args.synthetic, trajectory, args.size or 256)
+    elif args.colmap:
+        if not Path(args.colmap).is_dir():
+            raise UsageError(f"--colmap {args.colmap}: no such folder; it must hold images/ and sparse/0/")
+        scene = R.colmap_source(args.colmap, args.size)
+    else:
+        if not Path(args.llff).is_dir():
+            raise UsageError(f"--llff {args.llff}: no such folder; it must hold poses_bounds.npy and images/")
+        scene = R.llff_source(args.llff, args.size)
+    H, W = scene.images.shape[1:3]
+    matching = config.matching.model_dump()
+    for key, value in (("backend", args.matcher), ("pairs", args.pairs), ("pointmap_size", args.pointmap_size)):
+        if value is not None:
+            matching[key] = value
+    matching["image_size"] = max(H, W)
+    if args.focal_prior == "gt":
+        matching["focal_prior_px"] = float(scene.K[0, 0])
+    elif args.focal_prior is not None:
+        matching["focal_prior_px"] = float(args.focal_prior)
+    alignment = config.alignment.model_dump()
+    if args.iterations is not None:
+        alignment["iterations"] = args.iterations
+    row = R.run_registration_benchmark(scene, validate_settings(MatchingSettings, matching, "matching options"),
+                                       validate_settings(AlignmentSettings, alignment, "alignment options"))
+    _emit(row, args.json)
+    return 0
+
+
+def cmd_bench_calibration(args) -> int:
+    from lift_core.evaluation.depth_benchmark import calibration_benchmark
+
+    wide = calibration_benchmark(args.seed, 1.5, 8.0)
+    narrow = calibration_benchmark(args.seed, 3.0, 4.0)
+    _emit({**wide, "narrow": narrow}, args.json)
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="lift3d", description="LiftImage3D as a workflow: one image to 3D Gaussians.")
     sub = parser.add_subparsers(dest="command", required=True)
@@ -96,6 +143,27 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--overwrite", action="store_true", help="replace images already in --out")
     p.add_argument("--json", action="store_true")
     p.set_defaults(func=cmd_synth)
+
+    bench = sub.add_parser("bench", help="measurements against ground truth").add_subparsers(dest="bench", required=True)
+    p = bench.add_parser("registration", help="matching + alignment against ground-truth cameras")
+    p.add_argument("--synthetic", type=int, metavar="SEED", help="render synthetic scene SEED along --plan")
+    p.add_argument("--colmap", metavar="DIR", help="a scene folder with images/ and sparse/0 (frames in file order)")
+    p.add_argument("--llff", metavar="DIR", help="an LLFF scene folder (frames in file order)")
+    p.add_argument("--plan", default="small", help="trajectory preset for --synthetic (default: small, 4 x 8 x 2)")
+    p.add_argument("--size", type=int, help="longest image side (synthetic default 256; datasets: as stored)")
+    p.add_argument("--matcher", choices=["flow", "oracle", "mast3r"], help="matching backend (default: config's)")
+    p.add_argument("--pairs", help="pair graph: chain, star, window-K, complete (default: config's)")
+    p.add_argument("--pointmap-size", type=int, help="longest pointmap side")
+    p.add_argument("--iterations", type=int, help="global alignment iterations (default: config's, 400)")
+    p.add_argument("--focal-prior", help="'gt' (the source's true focal) or pixels; default: estimate it")
+    p.add_argument("--config", help="config YAML or preset for matching/alignment settings")
+    p.add_argument("--json", action="store_true")
+    p.set_defaults(func=cmd_bench_registration)
+
+    p = bench.add_parser("calibration", help="depth calibration on synthetic depth: paper vs published variant")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--json", action="store_true")
+    p.set_defaults(func=cmd_bench_calibration)
     return parser
 
 
@@ -103,7 +171,7 @@ def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     try:
         return args.func(args)
-    except (ConfigError, UsageError, FileNotFoundError) as exc:
+    except (ConfigError, UsageError, FileNotFoundError, ValueError, RuntimeError) as exc:
         print(f"lift3d {args.command}: error: {exc}", file=sys.stderr)
         return 2
 

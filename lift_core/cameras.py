@@ -267,3 +267,19 @@ def interpolate_pose(c2w_a, c2w_b, t: float) -> np.ndarray:
         q = (np.sin((1 - t) * theta) * qa + np.sin(t * theta) * qb) / np.sin(theta)
     centre = (1 - t) * c2w_a[:3, 3] + t * c2w_b[:3, 3]
     return make_c2w(quat_wxyz_to_rotmat(q), centre)
+
+
+def quat_wxyz_to_rotmat_torch(q):
+    """Differentiable torch version of `quat_wxyz_to_rotmat`: [..., 4] (w, x, y, z) -> [..., 3, 3]; q is normalised."""
+    import torch
+
+    q = q / q.norm(dim=-1, keepdim=True).clamp_min(1e-12)
+    w, x, y, z = q.unbind(-1)
+    return torch.stack(
+        [
+            torch.stack([1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)], -1),
+            torch.stack([2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)], -1),
+            torch.stack([2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)], -1),
+        ],
+        -2,
+    )

@@ -132,6 +132,57 @@ class DistortionSettings(Settings):
     seed: int = Field(default=0, ge=0)
 
 
+# --- stage 2: matching and alignment ------------------------------------------------------------------------
+
+class MatchingSettings(Settings):
+    """Pointmap matching: which backend, on which pair graph, at which pointmap resolution."""
+
+    backend: Literal["flow", "mast3r", "oracle"] = Field(
+        default="flow", description="flow: weight-free optical flow + essential matrix + triangulation; mast3r: the "
+        "paper's matcher (optional install, local checkpoint); oracle: synthetic ground truth (tests)"
+    )
+    pairs: str = Field(default="chain", pattern=r"^(chain|star|complete|window-[1-9][0-9]*)$",
+                       description="pair graph: chain (paper), star (published code), window-K, complete")
+    pointmap_size: int = Field(default=64, ge=16, le=1024, description="longest side of the pointmaps, pixels")
+    image_size: int = Field(default=512, ge=64, le=4096, description="longest side the matcher sees (flow, mast3r)")
+    focal_prior_px: float | None = Field(
+        default=None, gt=0, description="flow: focal length in pixels of the input size; None = self-calibrate"
+    )
+    checkpoint: str | None = Field(default=None, description="mast3r: checkpoint file or model folder")
+    allow_pickle: bool = Field(default=False, description="mast3r: allow a pickled checkpoint (only for trusted files)")
+    device: str = Field(default="cpu", description="torch device of learned matchers")
+
+
+class AlignmentSettings(Settings):
+    """Focal, chaining and global alignment (paper: 400 iterations)."""
+
+    iterations: int = Field(default=400, ge=0, le=100000, description="global alignment iterations (0 = chaining only)")
+    lr: float = Field(default=0.01, gt=0, le=1.0, description="Adam learning rate (scene normalised to unit depth)")
+    optimize_depth: bool = Field(default=True, description="optimise a depth per pixel (else one depth scale per view)")
+    min_conf: float = Field(default=0.2, ge=0, description="points below this confidence are ignored")
+    voxel_size: float = Field(default=0.01, gt=0, description="point cloud voxel, as a fraction of the median depth")
+    seed: int = Field(default=0, ge=0)
+
+
+# --- stage 3: monocular depth and calibration --------------------------------------------------------------
+
+class DepthSettings(Settings):
+    """Monocular depth (Depth Anything V2 in the paper) and its calibration to the coarse depth from matching."""
+
+    backend: Literal["prior", "onnx", "transformers", "oracle"] = Field(
+        default="prior", description="prior: weight-free weak geometric guess; onnx: an exported Depth Anything V2 "
+        ".onnx; transformers: a local Depth Anything V2 model folder; oracle: ground truth (tests)"
+    )
+    checkpoint: str | None = Field(default=None, description="onnx file or transformers folder")
+    input_size: int = Field(default=518, ge=14, le=4096, description="short side fed to the model (multiple of 14)")
+    device: str = Field(default="cpu")
+    calibration: Literal["paper", "published"] = Field(
+        default="paper", description="paper: median scale/shift in disparity space; published: disparity fitted "
+        "linearly to depth as the published code does (wrong for wide depth ranges)"
+    )
+    min_conf: float = Field(default=0.2, ge=0, description="coarse-depth confidence needed to take part in the fit")
+
+
 # --- the whole configuration ---------------------------------------------------------------------------------------
 
 class LiftConfig(Settings):
@@ -142,6 +193,9 @@ class LiftConfig(Settings):
     render: RenderSettings = Field(default_factory=RenderSettings)
     scene: SceneSettings = Field(default_factory=SceneSettings)
     distortion: DistortionSettings = Field(default_factory=DistortionSettings)
+    matching: MatchingSettings = Field(default_factory=MatchingSettings)
+    alignment: AlignmentSettings = Field(default_factory=AlignmentSettings)
+    depth: DepthSettings = Field(default_factory=DepthSettings)
 
 
 CONFIG_DIR = Path(__file__).resolve().parent.parent / "configs"

@@ -1,0 +1,166 @@
+"""Registration benchmark: scene sources with ground-truth cameras, matching + alignment, and errors against truth.
+
+Errors are measured after aligning the estimate to the truth: rotations by the chordal mean rotation (SVD of
+sum R_gt R_est^T), camera centres by a similarity (Umeyama). center_err_rel is the median centre error divided by the
+extent of the true camera centres (the diagonal of their bounding box).
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+from lift_core.alignment import procrustes, register
+from lift_core.cameras import rotation_angle_deg, scale_intrinsics
+from lift_core.config import AlignmentSettings, MatchingSettings, RenderSettings, SceneSettings, TrajectorySettings
+from lift_core.matching import pair_graph, run_matcher
+from lift_core.matching.pairs import chain_predecessor
+
+
+@dataclass
+class GroundTruthScene:
+    """Images [N, H, W, 3] uint8 with true c2w [N, 4, 4], K [3, 3] for (W, H), predecessor [N] and, if known, depth."""
+
+    name: str
+    images: np.ndarray
+    c2w: np.ndarray
+    K: np.ndarray
+    predecessor: np.ndarray
+    depth: np.ndarray | None = None
+
+
+def synthetic_source(seed: int, trajectory: TrajectorySettings, size: int) -> GroundTruthScene:
+    """Render synthetic scene `seed` along the plan of `trajectory` at size x size (clean frames)."""
+    from lift_core.synthetic import default_intrinsics, make_scene, render
+    from lift_core.trajectory import plan_trajectory
+
+    plan = plan_trajectory(trajectory)
+    settings = RenderSettings(width=size, height=size, supersample=2)
+    scene = make_scene(SceneSettings(seed=seed))
+    K = default_intrinsics(settings)
+    views = [render(scene, plan.c2w[v], K, settings) for v in range(plan.num_views)]
+    return GroundTruthScene(f"synthetic-{seed}", np.stack([v.rgb for v in views]), plan.c2w, K, plan.predecessor,
+                            np.stack([v.depth for v in views]))
+
+
+def _read_rgb(path: Path) -> np.ndarray:
+    image = cv2.imread(str(path), cv2.IMREAD_COLOR)
+    if image is None:
+        raise FileNotFoundError(f"{path}: missing or not a readable image")
+    return cv2.cvtColor(image, cv2.COLOR_BGR2RGB)
+
+
+def colmap_source(root: str | Path, size: int | None = None) -> GroundTruthScene:
+    """Read a scene folder with images/ and sparse/0 (COLMAP text); frames in file order form one chain.
+
+    All images must share one pinhole camera; `size` resizes so the longest side is `size` pixels.
+    """
+    from lift_core.evaluation.colmap import read_colmap_text
+
+    root = Path(root)
+    model_dir = root / "sparse" / "0" if (root / "sparse" / "0").is_dir() else root / "sparse"
+    model = read_colmap_text(model_dir)
+    images, c2w = [], []
+    for im in model.images:
+        images.append(_read_rgb(root / "images" / im.name))
+        c2w.append(im.c2w)
+    cams = {model.cameras[im.camera_id].params for im in model.images}
+    if len(cams) != 1:
+        raise ValueError(f"{model_dir}: images use {len(cams)} different intrinsics; the benchmark assumes one camera")
+    cam = model.cameras[model.images[0].camera_id]
+    K = cam.K()
+    return _resized(GroundTruthScene(root.name, np.stack(images), np.stack(c2w), K, chain_predecessor(len(images))),
+                    size)
+
+
+def llff_source(root: str | Path, size: int | None = None) -> GroundTruthScene:
+    """Read an LLFF scene (poses_bounds.npy + images/ in sorted name order); frames in file order form one chain."""
+    from lift_core.evaluation.llff import read_llff
+
+    scene = read_llff(root)
+    return _resized(GroundTruthScene(Path(root).name, scene.images, scene.c2w, scene.K, chain_predecessor(len(scene.images))),
+                    size)
+
+
+def _resized(scene: GroundTruthScene, size: int | None) -> GroundTruthScene:
+    H, W = scene.images.shape[1:3]
+    if size is None or max(H, W) == size:
+        return scene
+    s = size / max(H, W)
+    new = (round(W * s), round(H * s))
+    images = np.stack([cv2.resize(im, new, interpolation=cv2.INTER_AREA) for im in scene.images])
+    return GroundTruthScene(scene.name, images, scene.c2w, scale_intrinsics(scene.K, (W, H), new), scene.predecessor)
+
+
+def make_matcher(settings: MatchingSettings, scene: GroundTruthScene | None = None):
+    """Return the matcher named by `settings.backend` (the oracle needs a scene with depth)."""
+    if settings.backend == "flow":
+        from lift_core.matching.flow import FlowMatcher
+
+        return FlowMatcher(settings.pointmap_size, settings.image_size, settings.focal_prior_px)
+    if settings.backend == "oracle":
+        from lift_core.matching.oracle import OracleMatcher
+
+        if scene is None or scene.depth is None:
+            raise ValueError("the oracle matcher needs ground-truth depth: use it with a synthetic scene")
+        H, W = scene.images.shape[1:3]
+        s = settings.pointmap_size / max(H, W)
+        return OracleMatcher(scene.depth, scene.c2w, scene.K, (round(W * s), round(H * s)))
+    from lift_core.matching.mast3r import Mast3rMatcher
+
+    return Mast3rMatcher(settings)
+
+
+def registration_errors(c2w_est: np.ndarray, c2w_gt: np.ndarray) -> dict:
+    """Return rotation errors (degrees) and the relative centre error after aligning the estimate to the truth."""
+    R_est, R_gt = c2w_est[:, :3, :3], c2w_gt[:, :3, :3]
+    U, _, Vt = np.linalg.svd(np.einsum("nij,nkj->ik", R_gt, R_est))
+    R_align = U @ np.diag([1.0, 1.0, np.sign(np.linalg.det(U @ Vt))]) @ Vt
+    rot = rotation_angle_deg(np.einsum("ij,njk->nik", R_align, R_est), R_gt)
+    c_est, c_gt = c2w_est[:, :3, 3], c2w_gt[:, :3, 3]
+    s, R, t = procrustes(c_est, c_gt)
+    err = np.linalg.norm(s * c_est @ R.T + t - c_gt, axis=1)
+    extent = float(np.linalg.norm(c_gt.max(0) - c_gt.min(0)))
+    return {
+        "rot_err_deg_median": float(np.median(rot)),
+        "rot_err_deg_max": float(rot.max()),
+        "center_err_rel": float(np.median(err) / extent),
+        "center_err_rel_max": float(err.max() / extent),
+    }
+
+
+def run_registration_benchmark(scene: GroundTruthScene, matching: MatchingSettings, alignment: AlignmentSettings) -> dict:
+    """Match and align `scene`'s frames; return the benchmark row (counts, errors, focal error, seconds)."""
+    matcher = make_matcher(matching, scene)
+    pairs = pair_graph(matching.pairs, scene.predecessor)
+    calls = []
+    start = time.perf_counter()
+    pointmaps = run_matcher(matcher, scene.images, pairs, on_pair=lambda i, j: calls.append((i, j)))
+    t_match = time.perf_counter() - start
+    reg = register(scene.images, pointmaps, alignment)
+    seconds = time.perf_counter() - start
+    H, W = scene.images.shape[1:3]
+    h, w = reg.depth.shape[1:]
+    focal_est = reg.K[0, 0] * W / w
+    row = {
+        "scene": scene.name,
+        "frames": len(scene.images),
+        "pairs": len(pairs),
+        "pair_graph": matching.pairs,
+        "matcher": matcher.name,
+        "weight_free": matcher.weight_free,
+        "matcher_calls": len(calls),
+        **registration_errors(reg.c2w, scene.c2w),
+        "focal_err_rel": float(abs(focal_est - scene.K[0, 0]) / scene.K[0, 0]),
+        "focal_px": float(focal_est),
+        "focal_source": getattr(matcher, "log", {}).get("focal_source", "pointmaps"),
+        "iterations": alignment.iterations,
+        "size": [int(W), int(H)],
+        "seconds_matching": round(t_match, 3),
+        "seconds": round(seconds, 3),
+    }
+    return row

@@ -1,0 +1,45 @@
+"""Pair graphs named by a short string, parsed here and nowhere else (as in DUSt3R's scene graphs).
+
+- `chain`: each view with its predecessor on its trajectory (the paper): views - 1 pairs.
+- `star`: every view with the input view 0 (what the published LiftImage3D code does).
+- `window-K`: each view with its K nearest ancestors on its trajectory (for a single chain: |i - j| <= K).
+- `complete`: every pair of views.
+
+A graph is built from `predecessor` [V] (the plan's tree, -1 at the input view); a dataset read as one chain in file
+order has predecessor[i] = i - 1. Pairs are (i, j) with i the earlier view (its frame is the pair's frame).
+"""
+
+from __future__ import annotations
+
+import re
+
+import numpy as np
+
+PAIR_GRAPH_PATTERN = r"^(chain|star|complete|window-[1-9][0-9]*)$"
+
+
+def chain_predecessor(num_views: int) -> np.ndarray:
+    """Return the predecessor array of views taken in order as one chain."""
+    return np.arange(num_views) - 1
+
+
+def pair_graph(name: str, predecessor: np.ndarray) -> list[tuple[int, int]]:
+    """Return the pairs (i, j), i before j on the trajectory or in index order, of the graph `name`."""
+    if not re.match(PAIR_GRAPH_PATTERN, name):
+        raise ValueError(f"unknown pair graph {name!r}; allowed: chain, star, window-K (K >= 1), complete")
+    predecessor = np.asarray(predecessor)
+    V = len(predecessor)
+    if name == "chain":
+        return [(int(p), v) for v, p in enumerate(predecessor) if p >= 0]
+    if name == "star":
+        return [(0, v) for v in range(1, V)]
+    if name == "complete":
+        return [(i, j) for i in range(V) for j in range(i + 1, V)]
+    k = int(name.split("-")[1])
+    pairs = []
+    for v in range(V):
+        ancestor, hops = int(predecessor[v]), 0
+        while ancestor >= 0 and hops < k:
+            pairs.append((ancestor, v))
+            ancestor, hops = int(predecessor[ancestor]), hops + 1
+    return sorted(pairs)
