@@ -7,3 +7,13 @@ render:
   width: 256
   height: 256
   supersample: 1
+matching:
+  backend: flow          # weight-free stand-in for MASt3R
+  pairs: chain           # the paper's chain pairs: views - 1 matcher calls
+  pointmap_size: 64
+  image_size: 256
+alignment:
+  iterations: 200
+depth:
+  backend: prior         # weight-free WEAK prior; use onnx/transformers with a Depth Anything V2 checkpoint
+  calibration: paper

@@ -7,3 +7,17 @@ render:
   height: 576
   fov_x_deg: 60.0
   supersample: 2
+matching:
+  backend: mast3r        # needs MASt3R installed; set checkpoint to your local MASt3R file or folder
+  checkpoint: null
+  allow_pickle: false    # the released .pth is pickled: set true only for a file you trust
+  pairs: chain
+  image_size: 512
+  pointmap_size: 128
+alignment:
+  iterations: 400        # the paper's global alignment
+depth:
+  backend: onnx          # Depth Anything V2 exported to ONNX; set checkpoint to the .onnx file
+  checkpoint: null
+  input_size: 518
+  calibration: paper

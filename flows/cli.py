@@ -78,6 +78,87 @@ def cmd_synth(args) -> int:
     return 0
 
 
+def read_rgb(path: str | Path):
+    """Read an image file as [H, W, 3] uint8 RGB; raise UsageError naming the file when it cannot be read."""
+    import cv2
+
+    p = Path(path)
+    if not p.is_file():
+        raise UsageError(f"{p}: no such file")
+    image = cv2.imread(str(p), cv2.IMREAD_COLOR)
+    if image is None:
+        raise UsageError(f"{p}: not a readable image (PNG, JPEG, ...)")
+    return cv2.cvtColor(image, cv2.COLOR_BGR2RGB)
+
+
+def cmd_generate(args) -> int:
+    import cv2
+    import numpy as np
+
+    from lift_core.config import DepthSettings, GenerationSettings, LiftConfig, SceneSettings
+    from lift_core.depth import make_depth_estimator
+    from lift_core.generation import make_generator, run_plan
+    from lift_core.synthetic import default_intrinsics
+    from lift_core.trajectory import plan_trajectory
+
+    config = load_config(args.config) if args.config else LiftConfig()
+    generation = config.generation.model_dump()
+    for key, value in (("backend", args.backend), ("frames_dir", args.frames_dir), ("fov_x_deg", args.fov),
+                       ("seed", args.seed)):
+        if value is not None:
+            generation[key] = value
+    generation = validate_settings(GenerationSettings, generation, "generation options")
+    plan = plan_trajectory(validate_settings(TrajectorySettings, args.plan, f"--plan {args.plan}")
+                           if args.plan else config.trajectory)
+    out = Path(args.out)
+    if (out / "clips").is_dir() and any((out / "clips").iterdir()) and not args.overwrite:
+        raise UsageError(f"--out {out}: already holds clips; choose another folder or pass --overwrite")
+    if generation.backend == "oracle":
+        from lift_core.generation.oracle import OracleGenerator
+        from lift_core.synthetic import make_scene, render
+
+        render_settings = config.render
+        scene = make_scene(validate_settings(SceneSettings, {"seed": args.scene}, "--scene"))
+        K = default_intrinsics(render_settings)
+        image = render(scene, np.eye(4), K, render_settings).rgb
+        generator = OracleGenerator(scene, render_settings, config.distortion)
+    else:
+        if not args.image:
+            raise UsageError(f"the {generation.backend} backend needs an IMAGE")
+        image = read_rgb(args.image)
+        H, W = image.shape[:2]
+        K = default_intrinsics(validate_settings(RenderSettings, {"width": W, "height": H,
+                                                                  "fov_x_deg": generation.fov_x_deg}, "image size"))
+        depth = make_depth_estimator(config.depth if config.depth.backend != "oracle" else DepthSettings())
+        generator = make_generator(generation, depth)
+    done = []
+
+    def save(clip, frames):
+        folder = out / "clips" / clip.id
+        folder.mkdir(parents=True, exist_ok=True)
+        for k, frame in enumerate(frames):
+            cv2.imwrite(str(folder / f"{k:03d}.png"), cv2.cvtColor(frame, cv2.COLOR_RGB2BGR))
+        done.append(clip.id)
+        print(f"clip {len(done)}/{len(plan.clips)}: {clip.id}", file=sys.stderr)
+
+    start = time.perf_counter()
+    run_plan(generator, plan, image, K, generation.seed, on_clip=save)
+    cameras = {
+        "convention": "OpenCV c2w relative to the input view (view 0); K in pixels, pixel centres at +0.5",
+        "backend": generator.name,
+        "weight_free": generator.weight_free,
+        "K": K.tolist(),
+        "views": [{"view": v, "clip": plan.clip_of_view[v], "predecessor": int(plan.predecessor[v]),
+                   "stamp": plan.stamps[v].tolist(), "c2w": plan.c2w[v].tolist()} for v in range(plan.num_views)],
+        "clips": [{"id": c.id, "level": c.level, "direction": c.direction, "parent": c.parent, "views": list(c.views)}
+                  for c in plan.clips],
+    }
+    (out / "cameras.json").write_text(json.dumps(cameras, indent=1))
+    _emit({"out": str(out), "backend": generator.name, "weight_free": generator.weight_free, "clips": len(done),
+           "views": plan.num_views, "seconds": round(time.perf_counter() - start, 3)}, args.json)
+    return 0
+
+
 def cmd_bench_registration(args) -> int:
     from lift_core.config import AlignmentSettings, LiftConfig, MatchingSettings
     from lift_core.evaluation import registration as R
@@ -110,9 +191,18 @@ def cmd_bench_registration(args) -> int:
     alignment = config.alignment.model_dump()
     if args.iterations is not None:
         alignment["iterations"] = args.iterations
-    row = R.run_registration_benchmark(scene, validate_settings(MatchingSettings, matching, "matching options"),
-                                       validate_settings(AlignmentSettings, alignment, "alignment options"))
-    _emit(row, args.json)
+    from lift_core.alignment import AlignmentError
+    from lift_core.matching import MatchingError
+
+    try:
+        row = R.run_registration_benchmark(scene, validate_settings(MatchingSettings, matching, "matching options"),
+                                           validate_settings(AlignmentSettings, alignment, "alignment options"))
+    except (AlignmentError, MatchingError) as exc:
+        # A registration that fails is a benchmark result too: say so in the same JSON shape and exit non-zero.
+        print(f"lift3d bench registration: registration failed: {exc}", file=sys.stderr)
+        _emit({"scene": scene.name, "frames": len(scene.images), "status": "failed", "error": str(exc)}, args.json)
+        return 1
+    _emit({**row, "status": "ok"}, args.json)
     return 0
 
 
@@ -143,6 +233,20 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--overwrite", action="store_true", help="replace images already in --out")
     p.add_argument("--json", action="store_true")
     p.set_defaults(func=cmd_synth)
+
+    p = sub.add_parser("generate", help="generate the plan's clips from one image")
+    p.add_argument("image", nargs="?", help="input image (not needed for --backend oracle)")
+    p.add_argument("--backend", choices=["warp", "frames", "oracle"], help="generator (default: config's, warp)")
+    p.add_argument("--plan", help="trajectory preset (default: the config's trajectory)")
+    p.add_argument("--out", required=True, help="output folder: clips/<clip id>/NNN.png and cameras.json")
+    p.add_argument("--frames-dir", help="frames backend: folder with one sub-folder or video per clip")
+    p.add_argument("--fov", type=float, help="horizontal field of view of the input image in degrees (default 60)")
+    p.add_argument("--scene", type=int, default=0, help="oracle backend: synthetic scene number")
+    p.add_argument("--seed", type=int)
+    p.add_argument("--config", help="config YAML or preset")
+    p.add_argument("--overwrite", action="store_true")
+    p.add_argument("--json", action="store_true")
+    p.set_defaults(func=cmd_generate)
 
     bench = sub.add_parser("bench", help="measurements against ground truth").add_subparsers(dest="bench", required=True)
     p = bench.add_parser("registration", help="matching + alignment against ground-truth cameras")

@@ -161,7 +161,7 @@ def chain(pairs: list[PairPointmaps], num_views: int, K: np.ndarray, min_conf: f
     """Initialise poses by chaining pairs along the spanning tree.
 
     Returns (c2w [N, 4, 4], world points [N, h, w, 3], pair similarities [(s, R, t)] mapping each pair's frame to the
-    world). Each pair is placed by Procrustes with scale on the view it shares with the registered part; its other
+    world, weak links: pairs placed on a fallback because they barely overlapped the registered part). Each pair is placed by Procrustes with scale on the view it shares with the registered part; its other
     view's pose comes from that similarity (first view: the pair frame is its camera) or PnP (second view).
     """
     c2w = np.zeros((num_views, 4, 4))
@@ -175,24 +175,37 @@ def chain(pairs: list[PairPointmaps], num_views: int, K: np.ndarray, min_conf: f
     world[0], world_conf[0] = first.pts_i, first.conf_i
     placed = {0}                            # views whose pose is set
 
+    weak_links: list[tuple[int, int]] = []
+
+    def overlap(p: PairPointmaps, view: int, conf: np.ndarray) -> np.ndarray:
+        """Weights of the pixels of `view` usable to place pair p: confident in the pair and in the world. Where
+        almost none are (a pair that barely matched), fall back to any triangulated world point, and record it."""
+        weight = np.minimum(conf, world_conf[view]).reshape(-1)
+        if (weight > min_conf).sum() >= 50:
+            return weight
+        weak_links.append((p.i, p.j))
+        return conf.reshape(-1) * (world_conf[view].reshape(-1) > 0)
+
     def place(e: int) -> tuple[float, np.ndarray, np.ndarray]:
         p = pairs[e]
         if p.i in world and p.i in placed:
             # The pair's frame is camera i, whose pose is known: only the pair's scale is unknown. A weighted median
             # of depth ratios is more robust than a full Procrustes fit to two noisy depth maps of the same pixels.
-            weight = np.minimum(p.conf_i, world_conf[p.i]).reshape(-1)
+            weight = overlap(p, p.i, p.conf_i)
             z_pair = p.pts_i[..., 2].reshape(-1)
             z_world = _depth_in_camera(world[p.i][None], c2w[p.i][None])[0].reshape(-1)
             ok = (weight > min_conf) & (z_pair > 0) & (z_world > 0)
             if ok.sum() < 3:
-                raise AlignmentError(f"pair ({p.i}, {p.j}) has fewer than 3 confident points on view {p.i}")
+                raise AlignmentError(f"pair ({p.i}, {p.j}) has fewer than 3 confident points on view {p.i}; the "
+                                     "frames may not overlap or the focal length may be wrong")
             s = _weighted_median(z_world[ok] / z_pair[ok], weight[ok])
             return s, c2w[p.i][:3, :3], c2w[p.i][:3, 3]
         known, pts, conf = (p.i, p.pts_i, p.conf_i) if p.i in world else (p.j, p.pts_j_in_i, p.conf_j)
-        weight = np.minimum(conf, world_conf[known]).reshape(-1)
+        weight = overlap(p, known, conf)
         ok = weight > min_conf
         if ok.sum() < 3:
-            raise AlignmentError(f"pair ({p.i}, {p.j}) has fewer than 3 confident points on view {known}")
+            raise AlignmentError(f"pair ({p.i}, {p.j}) has fewer than 3 confident points on view {known}; the "
+                                 "frames may not overlap or the focal length may be wrong")
         return procrustes(pts.reshape(-1, 3)[ok], world[known].reshape(-1, 3)[ok], weight[ok])
 
     for e, v in spanning_tree(pairs, num_views):
@@ -211,7 +224,7 @@ def chain(pairs: list[PairPointmaps], num_views: int, K: np.ndarray, min_conf: f
     for e in range(len(pairs)):                        # pairs off the tree
         if sims[e] is None:
             sims[e] = place(e)
-    return c2w, np.stack([world[v] for v in range(num_views)]), sims
+    return c2w, np.stack([world[v] for v in range(num_views)]), sims, weak_links
 
 
 def _depth_in_camera(world_pts: np.ndarray, c2w: np.ndarray) -> np.ndarray:
@@ -343,14 +356,14 @@ def register(images: np.ndarray, pairs: list[PairPointmaps], settings: Alignment
     own_conf = [p.conf_i * (p.conf_i > settings.min_conf) for p in pairs]
     focal = estimate_focal(np.stack(own), np.stack(own_conf))
     K = intrinsics(focal, focal, w / 2, h / 2)
-    c2w, world, sims = chain(pairs, N, K, settings.min_conf)
+    c2w, world, sims, weak_links = chain(pairs, N, K, settings.min_conf)
     depth0 = _depth_in_camera(world, c2w).astype(np.float32)
     depth0[depth0 <= 0] = 0.0
     conf = np.zeros((N, h, w), np.float32)
     for p in pairs:
         conf[p.i] = np.maximum(conf[p.i], p.conf_i)
         conf[p.j] = np.maximum(conf[p.j], p.conf_j)
-    log: dict = {"focal_px": focal, "pointmap_size": [w, h]}
+    log: dict = {"focal_px": focal, "pointmap_size": [w, h], "weak_links": weak_links}
     if settings.iterations > 0:
         c2w, depth, ga_log = global_alignment(pairs, c2w, depth0, sims, K, settings)
         log.update(ga_log)

@@ -132,6 +132,21 @@ class DistortionSettings(Settings):
     seed: int = Field(default=0, ge=0)
 
 
+class GenerationSettings(Settings):
+    """Frame generation along the trajectory (stage 1)."""
+
+    backend: Literal["warp", "frames", "oracle"] = Field(
+        default="warp", description="warp: weight-free depth-based forward splatting + inpainting; frames: your own "
+        "clips (a folder or video per clip); oracle: synthetic ground truth (tests, benchmarks)"
+    )
+    frames_dir: str | None = Field(default=None, description="frames: folder holding one sub-folder or video per clip")
+    fov_x_deg: float = Field(default=60.0, gt=5, lt=170, description="horizontal field of view assumed for the input "
+                             "image when its focal length is unknown")
+    warp_median_depth: float = Field(default=1.0, gt=0, description="warp: the relative depth map is scaled so its "
+                                     "median is this many scene units (the plan's orbit pivot is 0.8 ahead)")
+    seed: int = Field(default=0, ge=0)
+
+
 # --- stage 2: matching and alignment ------------------------------------------------------------------------
 
 class MatchingSettings(Settings):
@@ -193,6 +208,7 @@ class LiftConfig(Settings):
     render: RenderSettings = Field(default_factory=RenderSettings)
     scene: SceneSettings = Field(default_factory=SceneSettings)
     distortion: DistortionSettings = Field(default_factory=DistortionSettings)
+    generation: GenerationSettings = Field(default_factory=GenerationSettings)
     matching: MatchingSettings = Field(default_factory=MatchingSettings)
     alignment: AlignmentSettings = Field(default_factory=AlignmentSettings)
     depth: DepthSettings = Field(default_factory=DepthSettings)

@@ -70,3 +70,15 @@ def calibrate(mono: np.ndarray, kind: Literal["depth", "disparity"], coarse_dept
                                f"coarse depth; check that its kind ({kind!r}) is right")
     depth = np.where(np.isfinite(depth) & (depth > 0), depth, 0.0).astype(np.float32)
     return depth, {"scale": scale, "shift": shift, "space": fit_space, "pixels": int(valid.sum())}
+
+
+def depth_with_median(mono: np.ndarray, kind: Literal["depth", "disparity"], median_depth: float) -> np.ndarray:
+    """Return a z-depth [H, W] float32 from a relative map, scaled so its median is `median_depth` (no metric depth
+    to calibrate against yet: the warp generator needs a depth before matching has run). Disparity is inverted; a
+    relative map's shift is unknown and taken as zero."""
+    m = np.asarray(mono, dtype=np.float64)
+    depth = np.where(m > 0, 1.0 / np.maximum(m, 1e-12), 0.0) if kind == "disparity" else np.where(m > 0, m, 0.0)
+    valid = depth > 0
+    if not valid.any():
+        raise CalibrationError("the monocular map has no positive values to turn into depth")
+    return (depth * (median_depth / np.median(depth[valid]))).astype(np.float32)

@@ -1,5 +1,30 @@
 """Frame generators behind one protocol (`FrameGenerator`) and the articulated runner that executes a plan."""
 
+from __future__ import annotations
+
 from lift_core.generation.base import ClipRequest, FrameGenerator, run_plan
 
-__all__ = ["ClipRequest", "FrameGenerator", "run_plan"]
+__all__ = ["ClipRequest", "FrameGenerator", "make_generator", "run_plan"]
+
+
+def make_generator(settings, depth_estimator=None, median_depth: float | None = None) -> FrameGenerator:
+    """Return the generator named by `settings.backend` (GenerationSettings). `warp` takes the anchor's depth from
+    `depth_estimator` (the depth stage's protocol), scaled to `settings.warp_median_depth`. The oracle is built by
+    callers that hold a synthetic scene."""
+    if settings.backend == "warp":
+        from lift_core.depth.calibration import depth_with_median
+        from lift_core.generation.warp import WarpGenerator
+
+        if depth_estimator is None:
+            raise ValueError("the warp generator needs a depth estimator for the anchor frames")
+
+        def depth_of(anchor):
+            mono = depth_estimator.estimate(anchor)
+            return depth_with_median(mono.map, mono.kind, median_depth or settings.warp_median_depth)
+
+        return WarpGenerator(depth_of)
+    if settings.backend == "frames":
+        from lift_core.generation.frames import FramesGenerator
+
+        return FramesGenerator(settings.frames_dir)
+    raise ValueError(f"generation.backend {settings.backend!r} needs a synthetic scene; build OracleGenerator directly")

@@ -21,6 +21,7 @@ class ClipRequest:
     anchor_c2w: [4, 4] the anchor's pose relative to the input view (for generators that need absolute placement).
     stamps: [T, 2] the frames' (t_i, t_j) stamps.
     seed: the clip's seed.
+    clip_id: the plan's id of the clip ("left", "left/up", ...), for generators that read clips from disk.
     """
 
     anchor: np.ndarray
@@ -29,6 +30,7 @@ class ClipRequest:
     anchor_c2w: np.ndarray
     stamps: np.ndarray
     seed: int
+    clip_id: str = ""
 
 
 class FrameGenerator(Protocol):
@@ -50,6 +52,7 @@ def clip_request(plan: Plan, clip: Clip, anchor: np.ndarray, K: np.ndarray, seed
         anchor_c2w=plan.c2w[clip.anchor],
         stamps=plan.stamps[list(clip.views)],
         seed=int(np.random.SeedSequence([seed, index]).generate_state(1)[0]),
+        clip_id=clip.id,
     )
 
 

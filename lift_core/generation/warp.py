@@ -1,0 +1,90 @@
+"""`warp` generator (weight-free default): forward splatting of the anchor with its depth into each camera of the clip,
+holes filled by OpenCV inpainting. Deterministic.
+
+It shows what the anchor's pixels look like from the new cameras and nothing more: disoccluded regions are inpainted
+smears, not generated content. It is the stand-in for a video diffusion model, not one.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+
+import cv2
+import numpy as np
+
+from lift_core.cameras import c2w_to_w2c, pixel_rays
+from lift_core.generation.base import ClipRequest
+
+
+def forward_splat(image: np.ndarray, depth: np.ndarray, K: np.ndarray, src_to_dst: np.ndarray,
+                  depth_tolerance: float = 0.02) -> tuple[np.ndarray, np.ndarray]:
+    """Splat `image` [H, W, 3] uint8 with z-depth [H, W] (0 = invalid) into a camera `src_to_dst` [4, 4] away.
+
+    Each source pixel lands bilinearly on the 4 target pixels around its projection; a z-buffer keeps, per target pixel,
+    the splats within `depth_tolerance` (relative) of the nearest one. Returns (rgb [H, W, 3] float32 in [0, 255],
+    coverage [H, W] float32: the bilinear weight that landed; 0 = hole).
+    """
+    H, W = depth.shape
+    valid = depth.reshape(-1) > 0
+    pts = (pixel_rays(K, W, H).reshape(-1, 3) * depth.reshape(-1, 1))[valid]
+    colours = image.reshape(-1, 3)[valid].astype(np.float32)
+    cam = pts @ src_to_dst[:3, :3].T + src_to_dst[:3, 3]
+    z = cam[:, 2]
+    front = z > 1e-6
+    cam, z, colours = cam[front], z[front], colours[front]
+    uv = (cam @ K.T)[:, :2] / z[:, None] - 0.5          # continuous pixel index (centres at integers)
+    base = np.floor(uv).astype(np.int64)
+    frac = uv - base
+    targets, weights, zs, cols = [], [], [], []
+    for dx in (0, 1):
+        for dy in (0, 1):
+            x, y = base[:, 0] + dx, base[:, 1] + dy
+            w = (frac[:, 0] if dx else 1 - frac[:, 0]) * (frac[:, 1] if dy else 1 - frac[:, 1])
+            inside = (x >= 0) & (x < W) & (y >= 0) & (y < H) & (w > 1e-4)
+            targets.append(y[inside] * W + x[inside])
+            weights.append(w[inside])
+            zs.append(z[inside])
+            cols.append(colours[inside])
+    target, weight, zz, col = (np.concatenate(a) for a in (targets, weights, zs, cols))
+    zmin = np.full(H * W, np.inf)
+    np.minimum.at(zmin, target, zz)
+    keep = zz <= zmin[target] * (1.0 + depth_tolerance)
+    target, weight, col = target[keep], weight[keep], col[keep]
+    acc = np.zeros((H * W, 3), np.float64)
+    cover = np.zeros(H * W, np.float64)
+    np.add.at(acc, target, col * weight[:, None])
+    np.add.at(cover, target, weight)
+    rgb = np.where(cover[:, None] > 0, acc / np.maximum(cover, 1e-12)[:, None], 0.0)
+    return rgb.reshape(H, W, 3).astype(np.float32), cover.reshape(H, W).astype(np.float32)
+
+
+class WarpGenerator:
+    """Warps the anchor into each frame's camera; `depth_of(anchor) -> z-depth [H, W]` supplies the anchor's depth
+    (the depth stage's protocol, calibrated to scene units, or ground truth in tests)."""
+
+    name = "warp"
+    weight_free = True
+
+    def __init__(self, depth_of: Callable[[np.ndarray], np.ndarray], min_coverage: float = 0.3,
+                 inpaint_radius: int = 5):
+        self.depth_of = depth_of
+        self.min_coverage = min_coverage
+        self.inpaint_radius = inpaint_radius
+        self.last_holes: list[np.ndarray] = []   # per frame of the last clip: the pixels that were inpainted
+
+    def generate(self, request: ClipRequest) -> np.ndarray:
+        depth = np.asarray(self.depth_of(request.anchor), dtype=np.float32)
+        if depth.shape != request.anchor.shape[:2]:
+            raise ValueError(f"anchor depth is {depth.shape}, anchor is {request.anchor.shape[:2]}; they must match")
+        frames = [request.anchor]
+        self.last_holes = [np.zeros(depth.shape, bool)]
+        for k in range(1, len(request.c2w)):
+            src_to_dst = c2w_to_w2c(request.c2w[k])         # anchor camera -> frame k camera
+            rgb, cover = forward_splat(request.anchor, depth, request.K, src_to_dst)
+            holes = cover < self.min_coverage
+            out = np.clip(np.round(rgb), 0, 255).astype(np.uint8)
+            if holes.any():
+                out = cv2.inpaint(out, holes.astype(np.uint8), self.inpaint_radius, cv2.INPAINT_TELEA)
+            frames.append(out)
+            self.last_holes.append(holes)
+        return np.stack(frames)

@@ -1,0 +1,99 @@
+"""Alignment against analytic truth: Procrustes, focal, PnP, chaining and global alignment on oracle pointmaps."""
+
+import numpy as np
+import pytest
+
+from lift_core.alignment import (
+    AlignmentError,
+    estimate_focal,
+    pose_from_pointmap,
+    procrustes,
+    register,
+)
+from lift_core.cameras import axis_angle_to_rotmat, c2w_to_w2c, intrinsics, make_c2w, pixel_rays
+from lift_core.config import AlignmentSettings, RenderSettings, SceneSettings, TrajectorySettings
+from lift_core.evaluation.registration import registration_errors
+from lift_core.matching import MatchingError, pair_graph, run_matcher
+from lift_core.matching.oracle import OracleMatcher
+from lift_core.synthetic import default_intrinsics, make_scene, render
+from lift_core.trajectory import plan_trajectory
+
+
+def test_weighted_procrustes_recovers_a_similarity_and_ignores_zero_weights():
+    rng = np.random.default_rng(0)
+    a = rng.normal(size=(200, 3))
+    R = axis_angle_to_rotmat([0.3, -1.0, 0.2], 0.7)
+    b = 2.5 * a @ R.T + np.array([1.0, -2.0, 0.5])
+    w = np.ones(200)
+    b[:20] += rng.normal(size=(20, 3)) * 10     # outliers, weighted out
+    w[:20] = 0
+    s, R_est, t = procrustes(a, b, w)
+    assert s == pytest.approx(2.5) and np.allclose(R_est, R) and np.allclose(t, [1.0, -2.0, 0.5])
+
+
+def test_weiszfeld_focal_is_exact_on_clean_pointmaps_and_robust_to_outliers():
+    K = intrinsics(80.0, 80.0, 32, 24)
+    rng = np.random.default_rng(1)
+    depth = rng.uniform(1, 5, (3, 48, 64))
+    pts = pixel_rays(K, 64, 48)[None] * depth[..., None]
+    conf = np.ones((3, 48, 64))
+    assert estimate_focal(pts, conf) == pytest.approx(80.0, rel=1e-9)
+    bad = pts.copy()
+    bad[:, :5] *= np.array([1.5, 0.6, 1.0])      # 10 % of points with wrong directions
+    assert estimate_focal(bad, conf) == pytest.approx(80.0, rel=1e-3)
+
+
+def test_pose_from_pointmap_recovers_the_camera():
+    K = intrinsics(60.0, 60.0, 32, 32)
+    c2w = make_c2w(axis_angle_to_rotmat([0, 1.0, 0.2], 0.3), [0.4, -0.1, 0.2])
+    depth = np.random.default_rng(2).uniform(2, 4, (64, 64))
+    cam = pixel_rays(K, 64, 64) * depth[..., None]
+    pts = cam @ c2w[:3, :3].T + c2w[:3, 3]
+    est = pose_from_pointmap(pts, np.ones((64, 64)), K, 0.5)
+    assert np.abs(est - c2w).max() < 1e-6
+
+
+@pytest.fixture(scope="module")
+def oracle_scene():
+    rs = RenderSettings(width=128, height=128, supersample=1)
+    scene = make_scene(SceneSettings(seed=1))
+    K = default_intrinsics(rs)
+    plan = plan_trajectory(TrajectorySettings.model_validate({"preset": "small", "frames_per_clip": 4}))
+    views = [render(scene, plan.c2w[v], K, rs) for v in range(plan.num_views)]
+    return plan, K, np.stack([v.rgb for v in views]), np.stack([v.depth for v in views])
+
+
+def test_oracle_registration_with_noise_recovers_focal_and_rotations(oracle_scene):
+    plan, K, images, depth = oracle_scene
+    matcher = OracleMatcher(depth, plan.c2w, K, (48, 48), noise=0.005, seed=3)
+    pointmaps = run_matcher(matcher, images, pair_graph("chain", plan.predecessor))
+    reg = register(images, pointmaps, AlignmentSettings(iterations=200))
+    assert abs(reg.K[0, 0] * 128 / 48 - K[0, 0]) / K[0, 0] < 0.01
+    assert np.array_equal(reg.c2w[0], np.eye(4))
+    errors = registration_errors(reg.c2w, plan.c2w)
+    assert errors["rot_err_deg_median"] < 0.2
+    assert errors["center_err_rel"] < 0.02
+    assert reg.points.shape[1] == 3 and len(reg.points) == len(reg.colours) > 1000
+    assert reg.depth.shape == (len(images), 48, 48)
+
+
+def test_global_alignment_improves_on_chaining_when_pairs_overlap(oracle_scene):
+    plan, K, images, depth = oracle_scene
+    matcher = OracleMatcher(depth, plan.c2w, K, (32, 32), noise=0.02, seed=4)
+    pointmaps = run_matcher(matcher, images, pair_graph("window-3", plan.predecessor))
+    chained = registration_errors(register(images, pointmaps, AlignmentSettings(iterations=0)).c2w, plan.c2w)
+    aligned = registration_errors(register(images, pointmaps, AlignmentSettings(iterations=300)).c2w, plan.c2w)
+    assert aligned["rot_err_deg_median"] < 0.5 * chained["rot_err_deg_median"]
+    assert aligned["center_err_rel"] < chained["center_err_rel"]
+
+
+def test_disconnected_pairs_and_bad_input_are_clear_errors(oracle_scene):
+    plan, K, images, depth = oracle_scene
+    matcher = OracleMatcher(depth[:4], plan.c2w[:4], K, (16, 16))
+    pointmaps = run_matcher(matcher, images[:4], [(0, 1), (2, 3)])
+    with pytest.raises(AlignmentError, match=r"views \[2, 3\] are not connected"):
+        register(images[:4], pointmaps, AlignmentSettings(iterations=0))
+    with pytest.raises(MatchingError, match=r"pair \(0, 7\) names a frame outside 0..3"):
+        run_matcher(matcher, images[:4], [(0, 7)])
+    with pytest.raises(MatchingError, match="different sizes"):
+        run_matcher(matcher, [images[0], images[1][:64]], [(0, 1)])

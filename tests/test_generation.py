@@ -1,0 +1,111 @@
+"""Frame generation: the articulated runner, the weight-free warp generator and the user's own clips."""
+
+import json
+
+import cv2
+import numpy as np
+import pytest
+
+from flows.cli import main
+from lift_core.config import RenderSettings, SceneSettings, TrajectorySettings
+from lift_core.generation import run_plan
+from lift_core.generation.base import clip_request
+from lift_core.generation.frames import FramesError, FramesGenerator
+from lift_core.generation.warp import WarpGenerator
+from lift_core.synthetic import default_intrinsics, make_scene, render
+from lift_core.trajectory import plan_trajectory
+
+RS = RenderSettings(width=256, height=256, supersample=2)
+
+
+class CountingGenerator:
+    """Records every request and returns the anchor repeated: enough to check what the runner asks for."""
+
+    name = "counting"
+    weight_free = True
+
+    def __init__(self):
+        self.requests = []
+
+    def generate(self, request):
+        self.requests.append(request)
+        return np.repeat(request.anchor[None], len(request.c2w), axis=0)
+
+
+def test_runner_on_the_official_plan_calls_once_per_clip_with_the_right_anchors():
+    plan = plan_trajectory(TrajectorySettings.model_validate("official"))
+    image = np.random.default_rng(0).integers(0, 255, (8, 8, 3), dtype=np.uint8)
+    gen = CountingGenerator()
+    run_plan(gen, plan, image, np.eye(3), seed=0)
+    assert len(gen.requests) == 16
+    for request, clip in zip(gen.requests, plan.clips):
+        assert request.clip_id == clip.id
+        assert np.allclose(request.c2w[0], np.eye(4)) and len(request.c2w) == 16
+        assert np.allclose(request.anchor_c2w, plan.c2w[clip.anchor])
+    assert len({r.seed for r in gen.requests}) == 16       # each clip its own seed
+
+
+@pytest.fixture(scope="module")
+def scene_and_view():
+    scene = make_scene(SceneSettings(seed=1))
+    K = default_intrinsics(RS)
+    return scene, K, render(scene, np.eye(4), K, RS)
+
+
+def test_warp_matches_the_true_render_where_no_inpainting_was_needed(scene_and_view):
+    scene, K, view = scene_and_view
+    plan = plan_trajectory(TrajectorySettings.model_validate("tiny"))
+    gen = WarpGenerator(lambda anchor: view.depth)
+    for clip in plan.clips:
+        frames = gen.generate(clip_request(plan, clip, view.rgb, K, seed=0))
+        assert np.array_equal(frames[0], view.rgb)
+        for k in range(1, len(frames)):
+            truth = render(scene, plan.c2w[clip.views[k]], K, RS).rgb
+            ok = ~gen.last_holes[k]
+            mse = np.mean((frames[k][ok].astype(float) - truth[ok]) ** 2)
+            assert 10 * np.log10(255**2 / mse) >= 25.0
+            assert 0.5 < ok.mean() < 1.0           # it moved: some pixels had to be inpainted
+    again = gen.generate(clip_request(plan, plan.clips[0], view.rgb, K, seed=0))
+    first = gen.generate(clip_request(plan, plan.clips[0], view.rgb, K, seed=0))
+    assert np.array_equal(again, first)
+
+
+def test_frames_backend_reads_folders_and_videos_and_checks_them(tmp_path):
+    plan = plan_trajectory(TrajectorySettings.model_validate({"preset": "tiny", "directions": [
+        {"name": "left", "motion": "orbit", "step": 5.0}, {"name": "up", "motion": "translate", "step": 0.1}]}))
+    anchor = np.full((32, 48, 3), 7, np.uint8)
+    (tmp_path / "left").mkdir()
+    for k in range(1, 4):                                   # T - 1 frames: the anchor left out
+        cv2.imwrite(str(tmp_path / "left" / f"f{k}.png"), np.full((32, 48, 3), 10 * k, np.uint8))
+    writer = cv2.VideoWriter(str(tmp_path / "up.avi"), cv2.VideoWriter_fourcc(*"MJPG"), 5, (48, 32))
+    for k in range(4):
+        writer.write(np.full((32, 48, 3), 50 + 10 * k, np.uint8))
+    writer.release()
+    gen = FramesGenerator(tmp_path)
+    frames = run_plan(gen, plan, anchor, np.eye(3), seed=0)
+    assert frames.shape == (7, 32, 48, 3)
+    assert frames[plan.clip("left").views[2]].mean() == pytest.approx(20, abs=1)
+    assert frames[plan.clip("up").views[3]].mean() == pytest.approx(80, abs=3)
+    for k in (4, 5):
+        cv2.imwrite(str(tmp_path / "left" / f"f{k}.png"), np.zeros((32, 48, 3), np.uint8))
+    with pytest.raises(FramesError, match="5 frames, but clip 'left' needs 4 \\(with its anchor\\) or 3"):
+        gen.generate(clip_request(plan, plan.clip("left"), anchor, np.eye(3), 0))
+    with pytest.raises(FramesError, match="up.avi: frame 0 is 48x32, the anchor is 40x32"):
+        gen.generate(clip_request(plan, plan.clip("up"), np.zeros((32, 40, 3), np.uint8), np.eye(3), 0))
+    plan2 = plan_trajectory(TrajectorySettings.model_validate("tiny"))
+    with pytest.raises(FramesError, match="clip 'right': neither a folder"):
+        gen.generate(clip_request(plan2, plan2.clip("right"), anchor, np.eye(3), 0))
+
+
+def test_generate_command_writes_clips_and_cameras(tmp_path, capsys):
+    image = tmp_path / "in.png"
+    cv2.imwrite(str(image), (np.random.default_rng(0).random((48, 64, 3)) * 255).astype(np.uint8))
+    assert main(["generate", str(image), "--backend", "warp", "--plan", "tiny", "--out", str(tmp_path / "o"), "--json"]) == 0
+    summary = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+    assert summary["clips"] == 4 and summary["views"] == 13 and summary["weight_free"] is True
+    cameras = json.loads((tmp_path / "o" / "cameras.json").read_text())
+    assert len(cameras["views"]) == 13 and cameras["backend"] == "warp"
+    assert len(list((tmp_path / "o" / "clips" / "left").glob("*.png"))) == 4
+    (tmp_path / "bad.png").write_text("not an image")
+    assert main(["generate", str(tmp_path / "bad.png"), "--plan", "tiny", "--out", str(tmp_path / "p")]) == 2
+    assert "not a readable image" in capsys.readouterr().err

@@ -1,0 +1,44 @@
+"""Registration with the weight-free flow matcher on real photographs and on synthetic frames, through `lift3d bench`."""
+
+import json
+
+import pytest
+
+from flows.cli import main
+from lift_core.config import AlignmentSettings, MatchingSettings, TrajectorySettings
+from lift_core.evaluation.registration import colmap_source, run_registration_benchmark, synthetic_source
+
+
+def test_fountain_chain_registration_is_within_a_degree(fountain):
+    scene = colmap_source(fountain, 384)
+    row = run_registration_benchmark(scene, MatchingSettings(image_size=384), AlignmentSettings())
+    assert row["frames"] == 11 and row["pairs"] == row["matcher_calls"] == 10
+    assert row["focal_source"] == "self-calibrated" and row["focal_err_rel"] < 0.05
+    assert row["rot_err_deg_median"] < 1.0
+    assert row["center_err_rel"] < 0.01
+
+
+@pytest.mark.slow
+def test_synthetic_official_style_plan_with_flow_and_known_focal(capsys):
+    # The `small` plan (4 directions x 8 frames x 2 levels, 113 views) at 256 x 256 with clean oracle frames.
+    assert main(["bench", "registration", "--synthetic", "0", "--focal-prior", "gt", "--json"]) == 0
+    row = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+    assert row["frames"] == 113 and row["pairs"] == row["matcher_calls"] == 112
+    assert row["rot_err_deg_median"] < 0.5
+    assert row["center_err_rel"] < 0.02
+
+
+def test_oracle_matcher_bench_estimates_the_focal_from_pointmaps():
+    trajectory = TrajectorySettings.model_validate({"preset": "small", "frames_per_clip": 3})
+    scene = synthetic_source(2, trajectory, 96)
+    row = run_registration_benchmark(scene, MatchingSettings(backend="oracle", pointmap_size=32),
+                                     AlignmentSettings(iterations=50))
+    assert row["focal_source"] == "pointmaps" and row["focal_err_rel"] < 0.01
+    assert row["rot_err_deg_median"] < 0.05
+
+
+def test_bench_registration_needs_exactly_one_source(capsys, tmp_path):
+    assert main(["bench", "registration", "--json"]) == 2
+    assert "exactly one scene source" in capsys.readouterr().err
+    assert main(["bench", "registration", "--colmap", str(tmp_path / "nope"), "--json"]) == 2
+    assert "no such folder" in capsys.readouterr().err
