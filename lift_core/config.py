@@ -132,13 +132,35 @@ class DistortionSettings(Settings):
     seed: int = Field(default=0, ge=0)
 
 
+class MotionCtrlSettings(Settings):
+    """MotionCtrl-SVD (the paper's generator). Defaults follow MotionCtrl's SVD demo; the `paper` preset sets them."""
+
+    base_dir: str | None = Field(default=None, description="local diffusers folder of stable-video-diffusion-img2vid")
+    checkpoint: str | None = Field(default=None, description="motionctrl_svd.ckpt (sgm layout)")
+    unet_dir: str | None = Field(default=None, description="or: a diffusers-format MotionCtrl UNet folder")
+    allow_pickle: bool = Field(default=False, description="allow a pickled checkpoint (trusted files only)")
+    width: int = Field(default=1024, ge=64, le=4096, multiple_of=64)
+    height: int = Field(default=576, ge=64, le=4096, multiple_of=64)
+    steps: int = Field(default=25, ge=1, le=500, description="denoising steps")
+    min_guidance: float = Field(default=1.0, ge=0, description="classifier-free guidance on the first frame")
+    max_guidance: float = Field(default=2.5, ge=0, description="guidance on the last frame (linear in between)")
+    fps: int = Field(default=10, ge=1, le=60)
+    motion_bucket_id: int = Field(default=127, ge=0, le=1023)
+    cond_aug: float = Field(default=0.02, ge=0, le=1, description="noise added to the conditioning image")
+    speed: float = Field(default=1.0, gt=0, description="multiplies the RT translations (with [3, 1, 4])")
+    decode_chunk: int = Field(default=8, ge=1, description="frames decoded at once by the VAE")
+    device: str = Field(default="cuda")
+
+
 class GenerationSettings(Settings):
     """Frame generation along the trajectory (stage 1)."""
 
-    backend: Literal["warp", "frames", "oracle"] = Field(
+    backend: Literal["warp", "frames", "motionctrl", "oracle"] = Field(
         default="warp", description="warp: weight-free depth-based forward splatting + inpainting; frames: your own "
-        "clips (a folder or video per clip); oracle: synthetic ground truth (tests, benchmarks)"
+        "clips (a folder or video per clip); motionctrl: MotionCtrl-SVD (local weights, GPU); oracle: synthetic ground "
+        "truth (tests, benchmarks)"
     )
+    motionctrl: MotionCtrlSettings = Field(default_factory=MotionCtrlSettings)
     frames_dir: str | None = Field(default=None, description="frames: folder holding one sub-folder or video per clip")
     fov_x_deg: float = Field(default=60.0, gt=5, lt=170, description="horizontal field of view assumed for the input "
                              "image when its focal length is unknown")

@@ -23,6 +23,10 @@ def make_generator(settings, depth_estimator=None, median_depth: float | None = 
             return depth_with_median(mono.map, mono.kind, median_depth or settings.warp_median_depth)
 
         return WarpGenerator(depth_of)
+    if settings.backend == "motionctrl":
+        from lift_core.generation.motionctrl import MotionCtrlGenerator, load_pipeline
+
+        return MotionCtrlGenerator(load_pipeline(settings.motionctrl), settings.motionctrl)
     if settings.backend == "frames":
         from lift_core.generation.frames import FramesGenerator
 

@@ -1,0 +1,302 @@
+"""`motionctrl` generator: MotionCtrl on Stable Video Diffusion through diffusers' StableVideoDiffusionPipeline.
+
+MotionCtrl's Camera Motion Control Module adds, to every temporal transformer block of the SVD UNet, a
+`cc_projection = Linear(C + 12, C)` applied after the temporal self-attention (attn1) and before norm2/attn2, to the
+concatenation of the hidden state and the camera pose RT of each frame: world-to-camera [R | t] relative to the first
+frame, flattened row-major to 12 values, with the translation scaled by [3, 1, 4] * speed as MotionCtrl does. The
+poses are repeated for classifier-free guidance.
+
+Loading: the base SVD components (VAE, image encoder, scheduler, feature extractor, UNet) from a local diffusers folder,
+plus either the official `motionctrl_svd.ckpt` (sgm key layout, the `state_dict` of a full DiffusionEngine; its UNet
+under `model.diffusion_model.` is converted to diffusers names on load) or a ready diffusers-format MotionCtrl UNet
+folder. Checkpoints load with `weights_only=True`; a pickled one is refused unless `allow_pickle` is set.
+
+Verified here with tiny random models only (see tests/test_motionctrl.py); the real-weights run is tests/gpu/.
+"""
+
+from __future__ import annotations
+
+import re
+from pathlib import Path
+
+import cv2
+import numpy as np
+import torch
+
+from lift_core.cameras import c2w_to_motionctrl_rt
+from lift_core.config import MotionCtrlSettings
+from lift_core.generation.base import ClipRequest
+
+RT_TRANSLATION_SCALE = np.array([3.0, 1.0, 4.0])
+SGM_UNET_PREFIX = "model.diffusion_model."
+
+
+class MotionCtrlError(ValueError):
+    """MotionCtrl cannot be loaded or run: missing files, a pickled checkpoint, keys that do not convert."""
+
+
+def motionctrl_rt(c2w: np.ndarray, speed: float) -> np.ndarray:
+    """Return MotionCtrl's camera input [T, 12] float32 for a clip's c2w [T, 4, 4] (translation scaled)."""
+    rt = c2w_to_motionctrl_rt(c2w)
+    rt[:, [3, 7, 11]] *= RT_TRANSLATION_SCALE * speed
+    return rt.astype(np.float32)
+
+
+# --- the Camera Motion Control Module ---------------------------------------------------------------------------
+
+class _CameraPoses:
+    """Holds the RT [B, T, 12] of the current call, shared by every controlled block of one UNet."""
+
+    rt: torch.Tensor | None = None
+
+
+def _temporal_block_class():
+    from diffusers.models.attention import TemporalBasicTransformerBlock, _chunked_feed_forward
+
+    class MotionCtrlTemporalBlock(TemporalBasicTransformerBlock):
+        """diffusers' temporal block with MotionCtrl's cc_projection after the temporal self-attention."""
+
+        def forward(self, hidden_states, num_frames, encoder_hidden_states=None):
+            batch_frames, seq_length, channels = hidden_states.shape
+            batch_size = batch_frames // num_frames
+            x = hidden_states[None, :].reshape(batch_size, num_frames, seq_length, channels)
+            x = x.permute(0, 2, 1, 3).reshape(batch_size * seq_length, num_frames, channels)
+            residual = x
+            x = self.norm_in(x)
+            x = _chunked_feed_forward(self.ff_in, x, self._chunk_dim, self._chunk_size) if self._chunk_size \
+                else self.ff_in(x)
+            if self.is_res:
+                x = x + residual
+            x = self.attn1(self.norm1(x), encoder_hidden_states=None) + x
+            rt = self._camera.rt
+            if rt is None:
+                raise MotionCtrlError("MotionCtrl blocks ran without camera poses; call through MotionCtrlGenerator")
+            rt = rt.to(x.dtype)
+            if rt.shape[0] != batch_size:                       # classifier-free guidance doubles the batch
+                rt = rt.repeat(batch_size // rt.shape[0], 1, 1)
+            rt = rt[:, None].expand(batch_size, seq_length, num_frames, 12).reshape(-1, num_frames, 12)
+            x = self.cc_projection(torch.cat([x, rt], dim=-1))
+            if self.attn2 is not None:
+                x = self.attn2(self.norm2(x), encoder_hidden_states=encoder_hidden_states) + x
+            ff = _chunked_feed_forward(self.ff, self.norm3(x), self._chunk_dim, self._chunk_size) if self._chunk_size \
+                else self.ff(self.norm3(x))
+            x = ff + x if self.is_res else ff
+            x = x[None, :].reshape(batch_size, seq_length, num_frames, channels).permute(0, 2, 1, 3)
+            return x.reshape(batch_size * num_frames, seq_length, channels)
+
+    return TemporalBasicTransformerBlock, MotionCtrlTemporalBlock
+
+
+def add_camera_control(unet) -> int:
+    """Give every temporal transformer block of `unet` a cc_projection (identity-initialised, so the UNet is unchanged
+    until weights are loaded); return how many blocks were controlled."""
+    base, controlled = _temporal_block_class()
+    camera = _CameraPoses()
+    unet._motionctrl_camera = camera
+    count = 0
+    for module in unet.modules():
+        if isinstance(module, base) and not isinstance(module, controlled):
+            dim = module.norm1.normalized_shape[0]
+            projection = torch.nn.Linear(dim + 12, dim)
+            with torch.no_grad():
+                projection.weight.zero_()
+                projection.weight[:, :dim] = torch.eye(dim)
+                projection.bias.zero_()
+            module.cc_projection = projection.to(next(module.parameters()).dtype)
+            module.__class__ = controlled
+            module._camera = camera
+            count += 1
+    return count
+
+
+# --- sgm (generative-models) <-> diffusers UNet key names ---------------------------------------------------------
+
+_RESNET = {"spatial_res_block.norm1": "in_layers.0", "spatial_res_block.conv1": "in_layers.2",
+           "spatial_res_block.time_emb_proj": "emb_layers.1", "spatial_res_block.norm2": "out_layers.0",
+           "spatial_res_block.conv2": "out_layers.3", "spatial_res_block.conv_shortcut": "skip_connection",
+           "temporal_res_block.norm1": "time_stack.in_layers.0", "temporal_res_block.conv1": "time_stack.in_layers.2",
+           "temporal_res_block.time_emb_proj": "time_stack.emb_layers.1",
+           "temporal_res_block.norm2": "time_stack.out_layers.0", "temporal_res_block.conv2": "time_stack.out_layers.3",
+           "time_mixer": "time_mixer"}
+_TRANSFORMER = {"temporal_transformer_blocks": "time_stack", "time_pos_embed.linear_1": "time_pos_embed.0",
+                "time_pos_embed.linear_2": "time_pos_embed.2"}
+_TOP = {"conv_in": "input_blocks.0.0", "time_embedding.linear_1": "time_embed.0",
+        "time_embedding.linear_2": "time_embed.2", "add_embedding.linear_1": "label_emb.0.0",
+        "add_embedding.linear_2": "label_emb.0.2", "conv_norm_out": "out.0", "conv_out": "out.2"}
+
+
+def _rename(rest: str, table: dict[str, str]) -> str:
+    for old, new in table.items():
+        if rest == old or rest.startswith(old + "."):
+            return new + rest[len(old):]
+    return rest
+
+
+def diffusers_to_sgm_key(key: str, layers_per_block: int, up_has_attention: list[bool]) -> str:
+    """Return the sgm VideoUNet name (without `model.diffusion_model.`) of a diffusers UNetSpatioTemporal key."""
+    L = layers_per_block
+    for old, new in _TOP.items():
+        if key.startswith(old + "."):
+            return new + key[len(old):]
+    m = re.match(r"down_blocks\.(\d+)\.(resnets|attentions)\.(\d+)\.(.*)", key)
+    if m:
+        i, kind, j, rest = int(m[1]), m[2], int(m[3]), m[4]
+        n = 1 + i * (L + 1) + j
+        return f"input_blocks.{n}.0.{_rename(rest, _RESNET)}" if kind == "resnets" \
+            else f"input_blocks.{n}.1.{_rename(rest, _TRANSFORMER)}"
+    m = re.match(r"down_blocks\.(\d+)\.downsamplers\.0\.conv\.(.*)", key)
+    if m:
+        return f"input_blocks.{1 + int(m[1]) * (L + 1) + L}.0.op.{m[2]}"
+    m = re.match(r"mid_block\.(resnets|attentions)\.(\d+)\.(.*)", key)
+    if m:
+        index = {("resnets", 0): 0, ("attentions", 0): 1, ("resnets", 1): 2}[(m[1], int(m[2]))]
+        table = _RESNET if m[1] == "resnets" else _TRANSFORMER
+        return f"middle_block.{index}.{_rename(m[3], table)}"
+    m = re.match(r"up_blocks\.(\d+)\.(resnets|attentions)\.(\d+)\.(.*)", key)
+    if m:
+        i, kind, j, rest = int(m[1]), m[2], int(m[3]), m[4]
+        n = i * (L + 1) + j
+        return f"output_blocks.{n}.0.{_rename(rest, _RESNET)}" if kind == "resnets" \
+            else f"output_blocks.{n}.1.{_rename(rest, _TRANSFORMER)}"
+    m = re.match(r"up_blocks\.(\d+)\.upsamplers\.0\.conv\.(.*)", key)
+    if m:
+        i = int(m[1])
+        return f"output_blocks.{i * (L + 1) + L}.{2 if up_has_attention[i] else 1}.conv.{m[2]}"
+    raise MotionCtrlError(f"no sgm name known for diffusers key {key!r}")
+
+
+def _sgm_names(unet) -> dict[str, str]:
+    """Return {sgm name: diffusers name} for every parameter and buffer of `unet`."""
+    L = unet.config.layers_per_block
+    L = L[0] if isinstance(L, (list, tuple)) else L
+    up_attn = [hasattr(block, "attentions") for block in unet.up_blocks]
+    return {diffusers_to_sgm_key(k, L, up_attn): k for k in unet.state_dict()}
+
+
+def diffusers_to_sgm(unet) -> dict[str, torch.Tensor]:
+    """Return `unet`'s weights under sgm names with the DiffusionEngine prefix (what motionctrl_svd.ckpt holds)."""
+    names = _sgm_names(unet)
+    state = unet.state_dict()
+    return {SGM_UNET_PREFIX + sgm: state[d].clone() for sgm, d in names.items()}
+
+
+def sgm_to_diffusers(state_dict: dict[str, torch.Tensor], unet) -> dict[str, torch.Tensor]:
+    """Convert a DiffusionEngine state dict's UNet (`model.diffusion_model.*`) to `unet`'s diffusers names.
+
+    Other entries (first_stage_model, conditioner, ...) are ignored: those components come from the base SVD folder.
+    Raises MotionCtrlError naming unknown UNet keys and missing ones.
+    """
+    names = _sgm_names(unet)
+    sgm = {k[len(SGM_UNET_PREFIX):]: v for k, v in state_dict.items() if k.startswith(SGM_UNET_PREFIX)}
+    unknown = sorted(set(sgm) - set(names))
+    missing = sorted(set(names) - set(sgm))
+    if unknown or missing:
+        raise MotionCtrlError(
+            "the MotionCtrl checkpoint does not fit this UNet: "
+            + (f"unknown keys {unknown[:8]}{' ...' if len(unknown) > 8 else ''} " if unknown else "")
+            + (f"missing keys {missing[:8]}{' ...' if len(missing) > 8 else ''}" if missing else "")
+        )
+    return {names[k]: v for k, v in sgm.items()}
+
+
+def load_state_dict(path: Path, allow_pickle: bool) -> dict[str, torch.Tensor]:
+    """Load a checkpoint's tensors without pickle (safetensors or `torch.load(weights_only=True)`); a pickled one only
+    with `allow_pickle`. A DiffusionEngine checkpoint's `state_dict` entry is unwrapped."""
+    if path.suffix == ".safetensors":
+        from safetensors.torch import load_file
+
+        return load_file(str(path))
+    try:
+        data = torch.load(path, map_location="cpu", weights_only=True)
+    except Exception as exc:   # torch raises UnpicklingError (or RuntimeError) for objects weights_only refuses
+        if not allow_pickle:
+            raise MotionCtrlError(f"{path} holds pickled Python objects, which are refused by default; if you trust "
+                                  "the file set generation.motionctrl.allow_pickle: true") from exc
+        data = torch.load(path, map_location="cpu", weights_only=False)
+    return data.get("state_dict", data) if isinstance(data, dict) else data
+
+
+def load_pipeline(settings: MotionCtrlSettings):
+    """Return a StableVideoDiffusionPipeline with camera control, from local files only (see module docstring)."""
+    try:
+        from diffusers import StableVideoDiffusionPipeline, UNetSpatioTemporalConditionModel
+    except ImportError:
+        raise MotionCtrlError("the motionctrl backend needs the `models` extra: pip install -e '.[models]'") from None
+    if not settings.base_dir:
+        raise MotionCtrlError("generation.motionctrl.base_dir is not set; point it at a local diffusers folder of "
+                              "stable-video-diffusion-img2vid (the base SVD that MotionCtrl was trained on)")
+    base = Path(settings.base_dir).expanduser()
+    if not (base / "model_index.json").is_file():
+        raise MotionCtrlError(f"{base} is not a diffusers pipeline folder (no model_index.json); set "
+                              "generation.motionctrl.base_dir to the SVD folder")
+    pipe = StableVideoDiffusionPipeline.from_pretrained(str(base), local_files_only=True)
+    if settings.unet_dir:
+        unet_dir = Path(settings.unet_dir).expanduser()
+        if not unet_dir.is_dir():
+            raise MotionCtrlError(f"generation.motionctrl.unet_dir {unet_dir} does not exist")
+        pipe.unet = UNetSpatioTemporalConditionModel.from_pretrained(str(unet_dir), local_files_only=True)
+        add_camera_control(pipe.unet)
+        projections = load_state_dict(unet_dir / "cc_projection.safetensors", False)
+        missing, unexpected = pipe.unet.load_state_dict(projections, strict=False)
+        if unexpected:
+            raise MotionCtrlError(f"{unet_dir / 'cc_projection.safetensors'}: unknown keys {unexpected[:8]}")
+    else:
+        if not settings.checkpoint:
+            raise MotionCtrlError("set generation.motionctrl.checkpoint (motionctrl_svd.ckpt) or unet_dir")
+        ckpt = Path(settings.checkpoint).expanduser()
+        if not ckpt.is_file():
+            raise MotionCtrlError(f"MotionCtrl checkpoint {ckpt} does not exist; put motionctrl_svd.ckpt there or "
+                                  "change generation.motionctrl.checkpoint")
+        add_camera_control(pipe.unet)
+        pipe.unet.load_state_dict(sgm_to_diffusers(load_state_dict(ckpt, settings.allow_pickle), pipe.unet))
+    return pipe.to(settings.device)
+
+
+def save_unet(pipe, folder: str | Path) -> None:
+    """Save a MotionCtrl UNet as a diffusers folder plus `cc_projection.safetensors` (loadable with `unet_dir`)."""
+    from safetensors.torch import save_file
+
+    folder = Path(folder)
+    controlled = {k: v for k, v in pipe.unet.state_dict().items() if ".cc_projection." in k}
+    plain = type(pipe.unet).from_config(pipe.unet.config)
+    plain.load_state_dict({k: v for k, v in pipe.unet.state_dict().items() if ".cc_projection." not in k})
+    plain.save_pretrained(str(folder))
+    save_file({k: v.contiguous() for k, v in controlled.items()}, str(folder / "cc_projection.safetensors"))
+
+
+class MotionCtrlGenerator:
+    """Generates a clip with MotionCtrl-SVD: the anchor as the conditioning image, the clip's poses as RT."""
+
+    name = "motionctrl"
+    weight_free = False
+
+    def __init__(self, pipeline, settings: MotionCtrlSettings):
+        if not hasattr(pipeline.unet, "_motionctrl_camera"):
+            raise MotionCtrlError("the pipeline's UNet has no camera control; load it with load_pipeline()")
+        self.pipe = pipeline
+        self.settings = settings
+
+    def generate(self, request: ClipRequest) -> np.ndarray:
+        from PIL import Image
+
+        s = self.settings
+        H, W = request.anchor.shape[:2]
+        T = len(request.c2w)
+        rt = torch.from_numpy(motionctrl_rt(request.c2w, s.speed))[None].to(s.device)
+        camera = self.pipe.unet._motionctrl_camera
+        camera.rt = rt
+        try:
+            frames = self.pipe(
+                Image.fromarray(cv2.resize(request.anchor, (s.width, s.height), interpolation=cv2.INTER_AREA)),
+                height=s.height, width=s.width, num_frames=T, num_inference_steps=s.steps,
+                min_guidance_scale=s.min_guidance, max_guidance_scale=s.max_guidance, fps=s.fps,
+                motion_bucket_id=s.motion_bucket_id, noise_aug_strength=s.cond_aug, decode_chunk_size=s.decode_chunk,
+                generator=torch.Generator(device="cpu").manual_seed(request.seed), output_type="np",
+            ).frames[0]
+        finally:
+            camera.rt = None
+        out = [request.anchor]
+        for frame in np.asarray(frames)[1:]:
+            frame8 = np.clip(np.round(frame * 255.0), 0, 255).astype(np.uint8)
+            out.append(cv2.resize(frame8, (W, H), interpolation=cv2.INTER_AREA))
+        return np.stack(out)
