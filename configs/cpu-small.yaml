@@ -17,3 +17,5 @@ alignment:
 depth:
   backend: prior         # weight-free WEAK prior; use onnx/transformers with a Depth Anything V2 checkpoint
   calibration: paper
+generation:
+  backend: warp          # weight-free stand-in: depth-based forward splatting + inpainting

@@ -21,3 +21,18 @@ depth:
   checkpoint: null
   input_size: 518
   calibration: paper
+generation:
+  backend: motionctrl    # MotionCtrl-SVD; set base_dir (diffusers SVD folder) and checkpoint (motionctrl_svd.ckpt)
+  motionctrl:
+    base_dir: null
+    checkpoint: null
+    width: 1024
+    height: 576
+    steps: 25
+    min_guidance: 1.0
+    max_guidance: 2.5
+    fps: 10
+    motion_bucket_id: 127
+    cond_aug: 0.02
+    speed: 1.0
+    device: cuda
