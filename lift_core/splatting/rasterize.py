@@ -1,0 +1,228 @@
+"""Gaussian rasterization with gsplat's conventions: one entry point, a pure-torch tile rasterizer for the CPU and a
+brute-force dense reference that the tests hold it against.
+
+Conventions (as gsplat's `rasterization`): means [N, 3] world, quats [N, 4] (w, x, y, z, need not be unit), scales
+[N, 3] linear, opacities [N] in (0, 1), colors [N, 3], viewmat [4, 4] world-to-camera with OpenCV axes, K [3, 3], pixel
+centres at +0.5, a 0.3-pixel low-pass added to every 2-D covariance. Compositing front to back in camera z order with
+gsplat's alpha rules: alpha = min(0.999, opacity * exp(-0.5 d^T conic d)); a Gaussian with alpha < 1/255 is skipped;
+compositing stops before the Gaussian that would bring the transmittance to 1e-4 or below. Depth is the expected
+z-depth (sum of z * weight / alpha). Gradients come from autograd.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import torch
+
+from lift_core.cameras import quat_wxyz_to_rotmat_torch
+
+ALPHA_MAX = 0.999
+ALPHA_MIN = 1.0 / 255.0
+T_MIN = 1e-4
+EPS_2D = 0.3
+NEAR = 0.01
+
+
+@dataclass
+class RasterSettings:
+    """Settings of the CPU tile rasterizer.
+
+    tile_size: pixels per tile side (gsplat: 16).
+    max_elements: bound on pixels x Gaussians evaluated at once (memory ~ 40 bytes each with autograd).
+    """
+
+    tile_size: int = 16
+    max_elements: int = 1 << 23
+
+
+@dataclass
+class Projected:
+    """Per-Gaussian screen-space quantities; `means2d` keeps its gradient for densification."""
+
+    means2d: torch.Tensor   # [N, 2] pixels
+    conics: torch.Tensor    # [N, 3] (a, b, c) of the inverse 2-D covariance [[a, b], [b, c]]
+    depths: torch.Tensor    # [N] camera z
+    radii: torch.Tensor     # [N] int, 0 = culled
+    opacities: torch.Tensor  # [N]
+
+
+@dataclass
+class RenderOutput:
+    rgb: torch.Tensor       # [H, W, 3]
+    alpha: torch.Tensor     # [H, W]
+    depth: torch.Tensor     # [H, W] expected z-depth (0 where alpha = 0)
+    info: Projected
+
+
+def project(means, quats, scales, opacities, viewmat, K, width: int, height: int) -> Projected:
+    """Project Gaussians into the camera (EWA splatting with gsplat's 0.3 px low-pass)."""
+    R_w2c, t_w2c = viewmat[:3, :3], viewmat[:3, 3]
+    cam = means @ R_w2c.T + t_w2c
+    x, y, z = cam.unbind(-1)
+    valid = z > NEAR
+    zs = torch.where(valid, z, torch.ones_like(z))
+    fx, fy, cx, cy = K[0, 0], K[1, 1], K[0, 2], K[1, 2]
+    means2d = torch.stack([fx * x / zs + cx, fy * y / zs + cy], -1)
+    R = quat_wxyz_to_rotmat_torch(quats)
+    M = R * scales[:, None, :]                                   # R S
+    cov_world = M @ M.transpose(1, 2)
+    cov_cam = R_w2c @ cov_world @ R_w2c.T
+    J = torch.zeros(len(means), 2, 3, dtype=means.dtype)
+    J[:, 0, 0] = fx / zs
+    J[:, 0, 2] = -fx * x / zs**2
+    J[:, 1, 1] = fy / zs
+    J[:, 1, 2] = -fy * y / zs**2
+    cov2d = J @ cov_cam @ J.transpose(1, 2)
+    a = cov2d[:, 0, 0] + EPS_2D
+    b = cov2d[:, 0, 1]
+    c = cov2d[:, 1, 1] + EPS_2D
+    det = a * c - b * b
+    valid = valid & (det > 0)
+    det = torch.where(valid, det, torch.ones_like(det))
+    conics = torch.stack([c / det, -b / det, a / det], -1)
+    mid = 0.5 * (a + c)
+    lam = mid + torch.sqrt(torch.clamp(mid * mid - det, min=0.1))
+    radii = torch.ceil(3.0 * torch.sqrt(lam)).detach()
+    on_screen = ((means2d[:, 0] + radii > 0) & (means2d[:, 0] - radii < width)
+                 & (means2d[:, 1] + radii > 0) & (means2d[:, 1] - radii < height)).detach()
+    radii = torch.where(valid & on_screen, radii, torch.zeros_like(radii)).long()
+    return Projected(means2d, conics, z, radii, opacities)
+
+
+def _composite(alpha: torch.Tensor, colors: torch.Tensor, depths: torch.Tensor, background: torch.Tensor):
+    """Front-to-back compositing of alpha [..., P, L] (sorted near to far) with colors [..., L, 3], depths [..., L].
+
+    One cumulative product: T after each Gaussian; the transmittance before it is that divided by (1 - alpha), which
+    never divides by zero since alpha <= 0.999; the accumulated alpha is the sum of the weights (telescoping).
+    """
+    alpha = torch.where(alpha >= ALPHA_MIN, alpha.clamp(max=ALPHA_MAX), torch.zeros_like(alpha))
+    next_T = torch.cumprod(1.0 - alpha, dim=-1)
+    weight = torch.where(next_T > T_MIN, alpha * next_T / (1.0 - alpha), torch.zeros_like(alpha))
+    acc = weight.sum(-1)
+    rgb = torch.einsum("...pl,...lc->...pc", weight, colors) + (1.0 - acc)[..., None] * background
+    depth = torch.einsum("...pl,...l->...p", weight, depths)
+    depth = torch.where(acc > 0, depth / acc.clamp_min(1e-10), torch.zeros_like(depth))
+    return rgb, acc, depth
+
+
+def _gaussian_alpha(pix: torch.Tensor, means2d, conics, opacities):
+    """alpha [..., P, L] of Gaussians [..., L] at pixels pix [P, 2] (or [..., P, 2])."""
+    d = pix[..., :, None, :] - means2d[..., None, :, :]
+    power = -0.5 * (conics[..., None, :, 0] * d[..., 0] ** 2 + conics[..., None, :, 2] * d[..., 1] ** 2) \
+        - conics[..., None, :, 1] * d[..., 0] * d[..., 1]
+    return torch.where(power <= 0, opacities[..., None, :] * torch.exp(power), torch.zeros_like(power))
+
+
+def rasterize_dense(means, quats, scales, opacities, colors, viewmat, K, width: int, height: int,
+                    background=None) -> RenderOutput:
+    """Brute-force reference: every Gaussian at every pixel (O(N H W) memory); for tests and tiny scenes."""
+    background = torch.zeros(3, dtype=means.dtype) if background is None else background
+    proj = project(means, quats, scales, opacities, viewmat, K, width, height)
+    keep = proj.radii > 0
+    order = torch.argsort(proj.depths[keep])
+    idx = torch.nonzero(keep)[:, 0][order]
+    ys, xs = torch.meshgrid(torch.arange(height, dtype=means.dtype), torch.arange(width, dtype=means.dtype),
+                            indexing="ij")
+    pix = torch.stack([xs, ys], -1).reshape(-1, 2) + 0.5
+    alpha = _gaussian_alpha(pix, proj.means2d[idx], proj.conics[idx], proj.opacities[idx])
+    rgb, acc, depth = _composite(alpha, colors[idx], proj.depths[idx], background)
+    return RenderOutput(rgb.reshape(height, width, 3), acc.reshape(height, width), depth.reshape(height, width), proj)
+
+
+def rasterize_tiles(means, quats, scales, opacities, colors, viewmat, K, width: int, height: int,
+                    background=None, settings: RasterSettings | None = None) -> RenderOutput:
+    """CPU tile rasterizer: Gaussians binned to the tiles their 3-sigma box touches, sorted by depth per tile, tiles
+    evaluated in batches padded to their longest list (memory bounded by `settings.max_elements`)."""
+    settings = settings or RasterSettings()
+    background = torch.zeros(3, dtype=means.dtype) if background is None else background
+    ts = settings.tile_size
+    proj = project(means, quats, scales, opacities, viewmat, K, width, height)
+    tiles_x, tiles_y = (width + ts - 1) // ts, (height + ts - 1) // ts
+    # --- binning (no gradients needed) ---
+    with torch.no_grad():
+        vis = torch.nonzero(proj.radii > 0)[:, 0]
+        m2d, r = proj.means2d[vis], proj.radii[vis].to(means.dtype)
+        x0 = ((m2d[:, 0] - r) / ts).floor().clamp(0, tiles_x - 1).long()
+        x1 = ((m2d[:, 0] + r) / ts).floor().clamp(0, tiles_x - 1).long()
+        y0 = ((m2d[:, 1] - r) / ts).floor().clamp(0, tiles_y - 1).long()
+        y1 = ((m2d[:, 1] + r) / ts).floor().clamp(0, tiles_y - 1).long()
+        nx, ny = x1 - x0 + 1, y1 - y0 + 1
+        counts = nx * ny
+        gauss = torch.repeat_interleave(vis, counts)
+        start = torch.repeat_interleave(torch.cumsum(counts, 0) - counts, counts)
+        local = torch.arange(len(gauss)) - start
+        nx_rep = torch.repeat_interleave(nx, counts)
+        tx = torch.repeat_interleave(x0, counts) + local % nx_rep
+        ty = torch.repeat_interleave(y0, counts) + local // nx_rep
+        tile = ty * tiles_x + tx
+        # sort by tile, then depth: depth rank within [0, 1) added to the tile id keeps one sort
+        depth_rank = torch.argsort(torch.argsort(proj.depths[gauss])).to(torch.float64) / max(len(gauss), 1)
+        order = torch.argsort(tile.to(torch.float64) + depth_rank)
+        tile, gauss = tile[order], gauss[order]
+        per_tile = torch.bincount(tile, minlength=tiles_x * tiles_y)
+        offsets = torch.cumsum(per_tile, 0) - per_tile
+    rgb = torch.empty(tiles_y * tiles_x, ts * ts, 3, dtype=means.dtype)
+    acc = torch.empty(tiles_y * tiles_x, ts * ts, dtype=means.dtype)
+    depth = torch.empty(tiles_y * tiles_x, ts * ts, dtype=means.dtype)
+    py, px = torch.meshgrid(torch.arange(ts, dtype=means.dtype), torch.arange(ts, dtype=means.dtype), indexing="ij")
+    local_pix = torch.stack([px, py], -1).reshape(-1, 2) + 0.5
+    tile_ids = torch.arange(tiles_x * tiles_y)
+    origin = torch.stack([(tile_ids % tiles_x) * ts, (tile_ids // tiles_x) * ts], -1).to(means.dtype)
+    # group tiles of similar list length into batches under the element budget
+    by_len = torch.argsort(per_tile)
+    i = 0
+    n_tiles = len(by_len)
+    rgb_parts, acc_parts, depth_parts, id_parts = [], [], [], []
+    while i < n_tiles:
+        L = int(per_tile[by_len[i]])
+        j = i + 1
+        while j < n_tiles:
+            L_next = int(per_tile[by_len[j]])
+            if (j - i + 1) * ts * ts * max(L_next, 1) > settings.max_elements:
+                break
+            L = L_next
+            j += 1
+        batch = by_len[i:j]
+        L = int(per_tile[batch].max()) if len(batch) else 0
+        B = len(batch)
+        pix = origin[batch][:, None, :] + local_pix[None]                      # [B, P, 2]
+        if L == 0:
+            rgb_b = background.expand(B, ts * ts, 3)
+            acc_b = torch.zeros(B, ts * ts, dtype=means.dtype)
+            depth_b = torch.zeros(B, ts * ts, dtype=means.dtype)
+        else:
+            slot = torch.arange(L)
+            take = offsets[batch][:, None] + slot[None]                          # [B, L]
+            present = slot[None] < per_tile[batch][:, None]
+            g = gauss[take.clamp(max=max(len(gauss) - 1, 0))]
+            op = torch.where(present, proj.opacities[g], torch.zeros_like(proj.opacities[g]))
+            alpha = _gaussian_alpha(pix, proj.means2d[g], proj.conics[g], op)  # [B, P, L]
+            rgb_b, acc_b, depth_b = _composite(alpha, colors[g], proj.depths[g], background)
+        rgb_parts.append(rgb_b)
+        acc_parts.append(acc_b)
+        depth_parts.append(depth_b)
+        id_parts.append(batch)
+        i = j
+    ids = torch.cat(id_parts)
+    inverse = torch.empty_like(ids)
+    inverse[ids] = torch.arange(len(ids))
+    rgb = torch.cat(rgb_parts)[inverse]
+    acc = torch.cat(acc_parts)[inverse]
+    depth = torch.cat(depth_parts)[inverse]
+
+    def untile(x):
+        x = x.reshape(tiles_y, tiles_x, ts, ts, *x.shape[2:]).transpose(1, 2)
+        return x.reshape(tiles_y * ts, tiles_x * ts, *x.shape[4:])[:height, :width]
+
+    return RenderOutput(untile(rgb), untile(acc), untile(depth), proj)
+
+
+def rasterize(means, quats, scales, opacities, colors, viewmat, K, width: int, height: int, background=None,
+              backend: str = "torch", settings: RasterSettings | None = None) -> RenderOutput:
+    """Render Gaussians (see module docstring); backend "torch" (CPU tiles) or "dense" (reference)."""
+    if backend == "dense":
+        return rasterize_dense(means, quats, scales, opacities, colors, viewmat, K, width, height, background)
+    if backend == "torch":
+        return rasterize_tiles(means, quats, scales, opacities, colors, viewmat, K, width, height, background, settings)
+    raise ValueError(f"unknown rasterizer backend {backend!r}; allowed: torch, dense")

@@ -1,0 +1,71 @@
+"""The CPU tile rasterizer against the brute-force dense reference, a float64 gradcheck, and an analytic Gaussian."""
+
+import math
+
+import pytest
+import torch
+
+from lift_core.splatting.rasterize import RasterSettings, rasterize
+
+
+def random_scene(N, W, dtype=torch.float64, seed=0):
+    g = torch.Generator().manual_seed(seed)
+    means = torch.stack([torch.rand(N, generator=g) * 3.2 - 1.6, torch.rand(N, generator=g) * 3.2 - 1.6,
+                         torch.rand(N, generator=g) * 2 + 3], -1).to(dtype)
+    scales = torch.exp(torch.rand(N, 3, generator=g) * math.log(5) + math.log(0.01)).to(dtype) * 2
+    quats = torch.randn(N, 4, generator=g).to(dtype)
+    opacities = (torch.rand(N, generator=g) * 0.9 + 0.05).to(dtype)
+    colors = torch.rand(N, 3, generator=g).to(dtype)
+    K = torch.tensor([[1.2 * W, 0, W / 2], [0, 1.2 * W, W / 2], [0, 0, 1]], dtype=dtype)
+    return [means, quats, scales, opacities, colors], torch.eye(4, dtype=dtype), K
+
+
+def render_and_grads(backend, params, viewmat, K, W, settings=None):
+    params = [p.clone().requires_grad_(True) for p in params]
+    out = rasterize(*params, viewmat, K, W, W, torch.ones(3, dtype=params[0].dtype), backend=backend,
+                    settings=settings)
+    target = torch.linspace(0, 1, W * W * 3, dtype=params[0].dtype).reshape(W, W, 3)
+    loss = ((out.rgb - target) ** 2).sum() + out.alpha.sum() + 0.1 * out.depth.sum()
+    loss.backward()
+    return out, [p.grad for p in params]
+
+
+@pytest.mark.parametrize("max_elements", [1 << 23, 5000])   # one batch, and many small batches
+def test_tile_rasterizer_matches_dense_reference_values_and_gradients(max_elements):
+    params, viewmat, K = random_scene(400, 40)
+    dense, dense_grads = render_and_grads("dense", params, viewmat, K, 40)
+    tiles, tile_grads = render_and_grads("torch", params, viewmat, K, 40, RasterSettings(max_elements=max_elements))
+    assert dense.alpha.mean() > 0.2                      # the scene covers the image
+    for a, b in ((dense.rgb, tiles.rgb), (dense.alpha, tiles.alpha), (dense.depth, tiles.depth)):
+        assert (a - b).abs().max() <= 1e-5
+    for a, b in zip(dense_grads, tile_grads):
+        assert a.abs().max() > 0
+        assert (a - b).abs().max() <= 1e-5
+
+
+def test_gradcheck_float64():
+    params, viewmat, K = random_scene(6, 8, seed=3)
+
+    def f(means, scales, opacities, colors):
+        out = rasterize(means, params[1], scales, opacities, colors, viewmat, K, 8, 8, torch.ones(3, dtype=torch.float64))
+        return out.rgb, out.alpha, out.depth
+
+    inputs = tuple(p.clone().requires_grad_(True) for p in (params[0], params[2], params[3], params[4]))
+    assert torch.autograd.gradcheck(f, inputs, eps=1e-6, atol=1e-5)
+
+
+def test_single_gaussian_matches_the_analytic_splat():
+    f, z, s, opacity = 10.0, 2.0, 0.1, 0.8
+    K = torch.tensor([[f, 0, 4.5], [0, f, 4.5], [0, 0, 1]], dtype=torch.float64)
+    out = rasterize(torch.tensor([[0.0, 0.0, z]], dtype=torch.float64), torch.tensor([[1.0, 0, 0, 0]], dtype=torch.float64),
+                    torch.full((1, 3), s, dtype=torch.float64), torch.tensor([opacity], dtype=torch.float64),
+                    torch.tensor([[1.0, 0.0, 0.0]], dtype=torch.float64), torch.eye(4, dtype=torch.float64), K, 9, 9,
+                    torch.zeros(3, dtype=torch.float64))
+    # The mean projects onto the centre of pixel (4, 4); one pixel to the right the splat has fallen by
+    # exp(-0.5 / var) with var = (f s / z)^2 + 0.3 (gsplat's low-pass).
+    var = (f * s / z) ** 2 + 0.3
+    assert out.alpha[4, 4].item() == pytest.approx(opacity)
+    assert out.alpha[4, 5].item() == pytest.approx(opacity * math.exp(-0.5 / var))
+    assert out.depth[4, 4].item() == pytest.approx(z)
+    assert out.rgb[4, 4].tolist() == pytest.approx([opacity, 0.0, 0.0])
+    assert int(out.info.radii[0]) == math.ceil(3 * math.sqrt(var))
