@@ -215,6 +215,15 @@ def cmd_bench_calibration(args) -> int:
     return 0
 
 
+def cmd_bench_raster(args) -> int:
+    from lift_core.splatting.benchmark import raster_benchmark
+
+    if args.n < 1 or args.size < 8:
+        raise UsageError("--n must be >= 1 and --size >= 8")
+    _emit(raster_benchmark(args.n, args.size, args.backend, args.repeats), args.json)
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="lift3d", description="LiftImage3D as a workflow: one image to 3D Gaussians.")
     sub = parser.add_subparsers(dest="command", required=True)
@@ -263,6 +272,14 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--config", help="config YAML or preset for matching/alignment settings")
     p.add_argument("--json", action="store_true")
     p.set_defaults(func=cmd_bench_registration)
+
+    p = bench.add_parser("raster", help="rasterizer forward + backward time on the standard random scene")
+    p.add_argument("--n", type=int, default=10000, help="number of Gaussians")
+    p.add_argument("--size", type=int, default=128, help="square image size")
+    p.add_argument("--backend", choices=["torch", "dense"], default="torch")
+    p.add_argument("--repeats", type=int, default=5)
+    p.add_argument("--json", action="store_true")
+    p.set_defaults(func=cmd_bench_raster)
 
     p = bench.add_parser("calibration", help="depth calibration on synthetic depth: paper vs published variant")
     p.add_argument("--seed", type=int, default=0)

@@ -69,3 +69,14 @@ def test_single_gaussian_matches_the_analytic_splat():
     assert out.depth[4, 4].item() == pytest.approx(z)
     assert out.rgb[4, 4].tolist() == pytest.approx([opacity, 0.0, 0.0])
     assert int(out.info.radii[0]) == math.ceil(3 * math.sqrt(var))
+
+
+def test_bench_raster_prints_the_agreed_keys(capsys):
+    import json
+
+    from flows.cli import main
+
+    assert main(["bench", "raster", "--n", "200", "--size", "32", "--repeats", "1", "--json"]) == 0
+    row = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+    assert {"n", "size", "backend", "seconds", "fwd_seconds", "bwd_seconds"} <= set(row)
+    assert row["n"] == 200 and row["backend"] == "torch" and row["seconds"] > 0

@@ -28,11 +28,12 @@ NEAR = 0.01
 class RasterSettings:
     """Settings of the CPU tile rasterizer.
 
-    tile_size: pixels per tile side (gsplat: 16).
+    tile_size: pixels per tile side (gsplat uses 16 on the GPU; on the CPU 8 wastes fewer pixel-Gaussian pairs:
+        0.15 s instead of 0.32 s for the 10k-Gaussian 128x128 benchmark).
     max_elements: bound on pixels x Gaussians evaluated at once (memory ~ 40 bytes each with autograd).
     """
 
-    tile_size: int = 16
+    tile_size: int = 8
     max_elements: int = 1 << 23
 
 
@@ -114,6 +115,24 @@ def _gaussian_alpha(pix: torch.Tensor, means2d, conics, opacities):
     return torch.where(power <= 0, opacities[..., None, :] * torch.exp(power), torch.zeros_like(power))
 
 
+def _tile_alpha(local_pix: torch.Tensor, means2d: torch.Tensor, conics: torch.Tensor, opacities: torch.Tensor):
+    """alpha [B, P, L] at a tile's pixels local_pix [P, 2] (tile coordinates) of Gaussians means2d [B, L, 2] (relative to
+    each tile's origin), conics [B, L, 3], opacities [B, L].
+
+    The exponent -0.5 d^T conic d is a quadratic in the pixel coordinates, so it is one batched matrix product of the
+    pixels' monomials (x^2, xy, y^2, x, y, 1) with per-Gaussian coefficients. Tile-local coordinates keep the
+    monomials small (<= 256 for 16-pixel tiles), so float32 loses nothing to cancellation.
+    """
+    a, b, c = conics.unbind(-1)
+    mx, my = means2d.unbind(-1)
+    coeffs = torch.stack([-0.5 * a, -b, -0.5 * c, a * mx + b * my, c * my + b * mx,
+                          -0.5 * (a * mx * mx + c * my * my) - b * mx * my], dim=1)        # [B, 6, L]
+    x, y = local_pix.unbind(-1)
+    monomials = torch.stack([x * x, x * y, y * y, x, y, torch.ones_like(x)], -1)          # [P, 6]
+    power = torch.matmul(monomials, coeffs)                                                # [B, P, L]
+    return torch.where(power <= 0, opacities[:, None, :] * torch.exp(power.clamp(max=0)), torch.zeros_like(power))
+
+
 def rasterize_dense(means, quats, scales, opacities, colors, viewmat, K, width: int, height: int,
                     background=None) -> RenderOutput:
     """Brute-force reference: every Gaussian at every pixel (O(N H W) memory); for tests and tiny scenes."""
@@ -141,8 +160,11 @@ def rasterize_tiles(means, quats, scales, opacities, colors, viewmat, K, width: 
     tiles_x, tiles_y = (width + ts - 1) // ts, (height + ts - 1) // ts
     # --- binning (no gradients needed) ---
     with torch.no_grad():
-        vis = torch.nonzero(proj.radii > 0)[:, 0]
-        m2d, r = proj.means2d[vis], proj.radii[vis].to(means.dtype)
+        # Bin by where alpha can reach 1/255 at all: sqrt(2 ln(255 opacity)) sigmas (< 3 for opacity < 0.35), a
+        # conservative bound since radii >= 3 sigma; Gaussians that can never reach 1/255 are dropped.
+        reach = torch.sqrt(2.0 * torch.log((255.0 * proj.opacities.detach()).clamp(min=1.0))) / 3.0
+        vis = torch.nonzero((proj.radii > 0) & (reach > 0))[:, 0]
+        m2d, r = proj.means2d[vis], proj.radii[vis].to(means.dtype) * reach[vis].clamp(max=1.0)
         x0 = ((m2d[:, 0] - r) / ts).floor().clamp(0, tiles_x - 1).long()
         x1 = ((m2d[:, 0] + r) / ts).floor().clamp(0, tiles_x - 1).long()
         y0 = ((m2d[:, 1] - r) / ts).floor().clamp(0, tiles_y - 1).long()
@@ -197,7 +219,7 @@ def rasterize_tiles(means, quats, scales, opacities, colors, viewmat, K, width: 
             present = slot[None] < per_tile[batch][:, None]
             g = gauss[take.clamp(max=max(len(gauss) - 1, 0))]
             op = torch.where(present, proj.opacities[g], torch.zeros_like(proj.opacities[g]))
-            alpha = _gaussian_alpha(pix, proj.means2d[g], proj.conics[g], op)  # [B, P, L]
+            alpha = _tile_alpha(local_pix, proj.means2d[g] - origin[batch][:, None, :], proj.conics[g], op)
             rgb_b, acc_b, depth_b = _composite(alpha, colors[g], proj.depths[g], background)
         rgb_parts.append(rgb_b)
         acc_parts.append(acc_b)

@@ -20,6 +20,7 @@ def main() -> None:
     parser.add_argument("--matchers", default="oracle,flow")
     parser.add_argument("--graphs", default="chain,star,complete")
     parser.add_argument("--size", type=int, default=256)
+    parser.add_argument("--iterations", type=int, default=400, help="global alignment iterations")
     args = parser.parse_args()
     # 4 directions x 4 frames x 2 levels of the official plan: 16 clips, 49 views.
     trajectory = TrajectorySettings.model_validate({"preset": "official", "frames_per_clip": 4})
@@ -29,7 +30,7 @@ def main() -> None:
             settings = MatchingSettings(backend=matcher, pairs=graph, image_size=args.size,
                                         focal_prior_px=float(scene.K[0, 0]) if matcher == "flow" else None)
             try:
-                row = run_registration_benchmark(scene, settings, AlignmentSettings())
+                row = run_registration_benchmark(scene, settings, AlignmentSettings(iterations=args.iterations))
             except (AlignmentError, MatchingError) as exc:
                 row = {"matcher": matcher, "pair_graph": graph, "frames": len(scene.images), "status": "failed",
                        "error": str(exc)}
