@@ -1,0 +1,71 @@
+"""Gaussian model: initialisation from points, SH colour, the standard 3DGS PLY and the .splat file."""
+
+import numpy as np
+import pytest
+import torch
+
+from lift_core.splatting.gaussians import PLY_PROPERTIES, from_points, load_ply, save_ply, save_splat, sh_to_rgb
+
+
+def grid_points(spacing=0.1, n=6):
+    r = np.arange(n) * spacing
+    return np.stack(np.meshgrid(r, r, r, indexing="ij"), -1).reshape(-1, 3)
+
+
+def test_initialisation_from_points_follows_3dgs():
+    pts = grid_points()
+    colours = np.tile(np.array([[200, 30, 90]], np.uint8), (len(pts), 1))
+    g = from_points(pts, colours)
+    inner = np.all((pts > 0.05) & (pts < 0.45), axis=1)        # interior points: 6 neighbours at 0.1
+    assert torch.allclose(g.scales[torch.from_numpy(inner)], torch.full((int(inner.sum()), 3), 0.1), atol=1e-6)
+    assert torch.allclose(g.opacities, torch.full((len(g),), 0.1))
+    assert torch.allclose(g.colors(torch.tensor([5.0, -3.0, 1.0])), torch.tensor([200, 30, 90]) / 255.0, atol=1e-6)
+
+
+def test_sh_degree_one_is_view_dependent_and_degree_zero_is_not():
+    sh = torch.zeros(1, 16, 3)
+    sh[0, 3, 0] = 1.0                        # the x-aligned degree-1 coefficient of the red channel
+    left, right = torch.tensor([[-1.0, 0, 0]]), torch.tensor([[1.0, 0, 0]])
+    assert sh_to_rgb(sh, left, 0)[0, 0] == sh_to_rgb(sh, right, 0)[0, 0] == 0.5
+    assert sh_to_rgb(sh, left, 1)[0, 0] > 0.5 > sh_to_rgb(sh, right, 1)[0, 0]
+
+
+def random_gaussians(n=50):
+    g = from_points(np.random.default_rng(0).random((n, 3)), np.random.default_rng(1).integers(0, 255, (n, 3)))
+    g.sh = torch.randn(n, 16, 3)
+    g.quats = torch.randn(n, 4)
+    g.opacity_logits = torch.randn(n)
+    g.log_scales = torch.randn(n, 3)
+    return g
+
+
+def test_ply_round_trip_is_exact_and_plyfile_reads_62_properties(tmp_path):
+    plyfile = pytest.importorskip("plyfile")
+    g = random_gaussians()
+    save_ply(g, tmp_path / "g.ply")
+    back = load_ply(tmp_path / "g.ply")
+    for a, b in ((g.means, back.means), (g.quats, back.quats), (g.log_scales, back.log_scales),
+                 (g.opacity_logits, back.opacity_logits), (g.sh, back.sh)):
+        assert torch.equal(a, b)
+    vertex = plyfile.PlyData.read(str(tmp_path / "g.ply"))["vertex"]
+    assert [p.name for p in vertex.properties] == PLY_PROPERTIES and len(PLY_PROPERTIES) == 62
+    # f_rest is channel-major: f_rest_0..14 are red's 15 higher coefficients.
+    assert np.allclose(vertex["f_rest_14"], g.sh[:, 15, 0].numpy()) and np.allclose(vertex["f_rest_15"], g.sh[:, 1, 1].numpy())
+    assert np.allclose(vertex["rot_0"], g.quats[:, 0].numpy()) and np.allclose(vertex["opacity"], g.opacity_logits.numpy())
+
+
+def test_splat_file_has_32_bytes_a_splat(tmp_path):
+    g = random_gaussians(10)
+    save_splat(g, tmp_path / "g.splat")
+    raw = np.fromfile(tmp_path / "g.splat", dtype=[("pos", "<f4", 3), ("scale", "<f4", 3), ("rgba", "u1", 4),
+                                                    ("rot", "u1", 4)])
+    assert (tmp_path / "g.splat").stat().st_size == 320
+    first = int(torch.argmax(g.log_scales.sum(-1).exp() * g.opacities))
+    assert np.allclose(raw["pos"][0], g.means[first].numpy())
+    assert np.allclose(raw["scale"][0], g.scales[first].numpy())
+
+
+def test_loading_something_else_is_a_clear_error(tmp_path):
+    (tmp_path / "x.ply").write_text("not a ply")
+    with pytest.raises(ValueError, match="not a PLY file"):
+        load_ply(tmp_path / "x.ply")
