@@ -220,6 +220,22 @@ class DepthSettings(Settings):
     min_conf: float = Field(default=0.2, ge=0, description="coarse-depth confidence needed to take part in the fit")
 
 
+# --- stage 4: distortion-aware splatting -------------------------------------------------------------------
+
+class DistortionFieldSettings(Settings):
+    """The distortion field: K-Planes over (x, y, z, t_i, t_j), a tiny MLP and offset heads (paper, section 3.3)."""
+
+    layout: Literal["paper", "published"] = Field(
+        default="paper", description="paper: 9 planes (xy, xz, yz and each spatial axis with t_i and with t_j); "
+        "published: the published code's 10, adding the t_i-t_j plane"
+    )
+    spatial_resolution: int = Field(default=64, ge=2, le=1024, description="base resolution of the spatial axes")
+    multires: tuple[int, ...] = Field(default=(1, 2), min_length=1, description="spatial resolution multipliers")
+    stamp_resolution: int = Field(default=25, ge=2, le=1024, description="resolution of the stamp axes")
+    features: int = Field(default=32, ge=1, le=256, description="features per plane")
+    hidden: int = Field(default=64, ge=4, le=1024, description="width of the MLP")
+
+
 # --- the whole configuration ---------------------------------------------------------------------------------------
 
 class LiftConfig(Settings):

@@ -1,0 +1,100 @@
+"""The distortion field: per-frame offsets of the canonical Gaussians, from K-Planes over (x, y, z, t_i, t_j).
+
+Each plane is a learned 2-D feature grid over two of the five axes; a point's feature at one scale is the product of its
+bilinearly sampled features on every plane, features are concatenated across the spatial scales, and a tiny MLP with
+three heads gives offsets of position, rotation (added to the quaternion) and log-scale. Stamp-axis planes start at 1
+(the product then ignores the stamp) and the heads' last layers at 0, so training starts at the canonical scene.
+Coordinates: xyz normalised to [-1, 1] by the box of the initial points; stamps are already in [-1, 1].
+"""
+
+from __future__ import annotations
+
+import torch
+import torch.nn.functional as F
+
+from lift_core.config import DistortionFieldSettings
+
+AXES = ("x", "y", "z", "t_i", "t_j")
+SPATIAL_PLANES = (("x", "y"), ("x", "z"), ("y", "z"))
+STAMP_PLANES = (("x", "t_i"), ("y", "t_i"), ("z", "t_i"), ("x", "t_j"), ("y", "t_j"), ("z", "t_j"))
+
+
+def plane_layout(layout: str) -> tuple[tuple[str, str], ...]:
+    """The planes of a layout: the paper's 9, or the published code's 10 (with t_i-t_j)."""
+    planes = SPATIAL_PLANES + STAMP_PLANES
+    return planes + (("t_i", "t_j"),) if layout == "published" else planes
+
+
+class DistortionField(torch.nn.Module):
+    def __init__(self, settings: DistortionFieldSettings, aabb: torch.Tensor):
+        """aabb: [2, 3] min and max corner of the initial points (the field's spatial box)."""
+        super().__init__()
+        self.settings = settings
+        self.register_buffer("aabb", aabb.to(torch.float32))
+        self.planes = plane_layout(settings.layout)
+        self.grids = torch.nn.ModuleList()
+        for m in settings.multires:
+            grids = torch.nn.ParameterList()
+            for a, b in self.planes:
+                res = [settings.spatial_resolution * m if ax in ("x", "y", "z") else settings.stamp_resolution
+                       for ax in (a, b)]
+                grid = torch.empty(1, settings.features, res[1], res[0])
+                if a.startswith("t") or b.startswith("t"):
+                    torch.nn.init.ones_(grid)
+                else:
+                    torch.nn.init.uniform_(grid, 0.1, 0.5)
+                grids.append(torch.nn.Parameter(grid))
+            self.grids.append(grids)
+        width = settings.features * len(settings.multires)
+        self.trunk = torch.nn.Sequential(torch.nn.Linear(width, settings.hidden), torch.nn.ReLU())
+        self.heads = torch.nn.ModuleDict({
+            name: torch.nn.Sequential(torch.nn.Linear(settings.hidden, settings.hidden), torch.nn.ReLU(),
+                                      torch.nn.Linear(settings.hidden, dim))
+            for name, dim in (("position", 3), ("rotation", 4), ("log_scale", 3))
+        })
+        for head in self.heads.values():
+            torch.nn.init.zeros_(head[-1].weight)
+            torch.nn.init.zeros_(head[-1].bias)
+
+    def features(self, means: torch.Tensor, stamp: torch.Tensor) -> torch.Tensor:
+        """K-Planes features [N, F * scales] of points means [N, 3] at one frame stamp [2]."""
+        xyz = 2.0 * (means - self.aabb[0]) / (self.aabb[1] - self.aabb[0]).clamp_min(1e-8) - 1.0
+        coords = torch.cat([xyz, stamp.to(means.dtype).expand(len(means), 2)], -1)             # [N, 5]
+        out = []
+        for grids in self.grids:
+            f = 1.0
+            for (a, b), grid in zip(self.planes, grids):
+                uv = coords[:, [AXES.index(a), AXES.index(b)]].view(1, -1, 1, 2)
+                sampled = F.grid_sample(grid, uv, mode="bilinear", padding_mode="border", align_corners=True)
+                f = f * sampled[0, :, :, 0].T                                                     # [N, F]
+            out.append(f)
+        return torch.cat(out, -1)
+
+    def forward(self, means: torch.Tensor, stamp: torch.Tensor) -> dict[str, torch.Tensor]:
+        """Offsets {"position": [N, 3], "rotation": [N, 4], "log_scale": [N, 3]} of Gaussians at frame `stamp`."""
+        h = self.trunk(self.features(means, stamp))
+        return {name: head(h) for name, head in self.heads.items()}
+
+    def regularisers(self) -> dict[str, torch.Tensor]:
+        """Named plane regularisers: total variation of the spatial planes, smoothness (second difference) along the
+        stamp axis of the stamp planes (frames next to each other distort alike)."""
+        tv = 0.0
+        smooth = 0.0
+        for grids in self.grids:
+            for (a, b), grid in zip(self.planes, grids):
+                if a.startswith("t") or b.startswith("t"):
+                    # grid is [1, F, res(b), res(a)]: the stamp axis is b (dim 2) or, for t_i-t_j, both.
+                    if b.startswith("t"):
+                        smooth = smooth + (grid[:, :, 2:] - 2 * grid[:, :, 1:-1] + grid[:, :, :-2]).pow(2).mean()
+                    if a.startswith("t"):
+                        smooth = smooth + (grid[..., 2:] - 2 * grid[..., 1:-1] + grid[..., :-2]).pow(2).mean()
+                else:
+                    tv = tv + (grid[:, :, 1:] - grid[:, :, :-1]).pow(2).mean() + \
+                        (grid[..., 1:] - grid[..., :-1]).pow(2).mean()
+        return {"plane_tv": torch.as_tensor(tv), "stamp_smoothness": torch.as_tensor(smooth)}
+
+
+def l_distort(field: DistortionField, means: torch.Tensor) -> torch.Tensor:
+    """The paper's L_distort: the offsets at the input view's stamp (0, 0) pulled to zero (mean absolute value)."""
+    offsets = field(means, torch.zeros(2, dtype=means.dtype))
+    return sum(o.abs().mean() for o in offsets.values())

@@ -1,0 +1,63 @@
+"""The K-Planes distortion field: layouts, start at the canonical scene, regularisers, L_distort."""
+
+import torch
+
+from lift_core.config import DistortionFieldSettings
+from lift_core.splatting.distortion import DistortionField, l_distort, plane_layout
+
+AABB = torch.tensor([[-1.0, -1.0, 2.0], [1.0, 1.0, 4.0]])
+
+
+def test_layouts_have_nine_and_ten_planes_and_no_stamp_stamp_plane_in_the_paper():
+    paper, published = plane_layout("paper"), plane_layout("published")
+    assert len(paper) == 9 and len(published) == 10
+    assert ("t_i", "t_j") not in paper and ("t_i", "t_j") in published
+
+
+def test_field_starts_at_zero_offsets_and_stamp_planes_at_one():
+    field = DistortionField(DistortionFieldSettings(spatial_resolution=8, stamp_resolution=5, features=4, hidden=8),
+                            AABB)
+    means = torch.rand(20, 3) * 2 - 1 + torch.tensor([0.0, 0.0, 3.0])
+    out = field(means, torch.tensor([0.5, -0.5]))
+    assert set(out) == {"position", "rotation", "log_scale"}
+    assert all(torch.equal(v, torch.zeros_like(v)) for v in out.values())
+    for grids in field.grids:
+        for (a, b), grid in zip(field.planes, grids):
+            if "t_i" in (a, b) or "t_j" in (a, b):
+                assert torch.equal(grid, torch.ones_like(grid))
+    # With stamp planes at 1 the features do not depend on the stamp.
+    assert torch.allclose(field.features(means, torch.tensor([0.9, 0.1])), field.features(means, torch.zeros(2)))
+
+
+def test_offsets_depend_on_the_stamp_once_planes_and_heads_move_and_l_distort_sees_the_input_stamp():
+    torch.manual_seed(0)
+    field = DistortionField(DistortionFieldSettings(spatial_resolution=8, stamp_resolution=5, features=4, hidden=8),
+                            AABB)
+    means = torch.rand(20, 3) * 2 - 1 + torch.tensor([0.0, 0.0, 3.0])
+    assert l_distort(field, means) == 0
+    with torch.no_grad():                         # what training does to the planes and the heads' last layers
+        for grids in field.grids:
+            for g in grids:
+                g.mul_(1 + 0.3 * torch.randn_like(g))
+        for head in field.heads.values():
+            head[-1].weight.normal_(0, 0.5)
+    a = field(means, torch.tensor([1.0, 0.0]))["position"]
+    b = field(means, torch.tensor([-1.0, 0.5]))["position"]
+    assert (a - b).abs().mean() > 1e-3
+    loss = l_distort(field, means)
+    loss.backward()
+    assert loss > 0 and field.heads["position"][-1].weight.grad.abs().sum() > 0
+    assert any(g.grad is not None and g.grad.abs().sum() > 0 for g in field.grids[0])
+
+
+def test_regularisers_are_named_and_vanish_on_constant_planes():
+    field = DistortionField(DistortionFieldSettings(spatial_resolution=8, stamp_resolution=5, features=2, hidden=8,
+                                                    layout="published"), AABB)
+    reg = field.regularisers()
+    assert set(reg) == {"plane_tv", "stamp_smoothness"}
+    assert reg["stamp_smoothness"] == 0 and reg["plane_tv"] > 0
+    with torch.no_grad():
+        for grids in field.grids:
+            for g in grids:
+                g.fill_(0.3)
+    assert field.regularisers()["plane_tv"] == 0
