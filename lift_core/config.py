@@ -236,6 +236,24 @@ class DistortionFieldSettings(Settings):
     hidden: int = Field(default=64, ge=4, le=1024, description="width of the MLP")
 
 
+class DensificationSettings(Settings):
+    """Adaptive density control of 3DGS (Kerbl et al. 2023); defaults are the paper's for 30k iterations."""
+
+    start: int = Field(default=500, ge=0, description="first iteration that densifies")
+    stop: int = Field(default=15000, ge=0, description="last iteration that densifies")
+    every: int = Field(default=100, ge=1, description="densify every this many iterations")
+    grad_threshold: float = Field(default=0.0002, gt=0, description="mean screen-space gradient norm that densifies")
+    percent_dense: float = Field(default=0.01, gt=0, description="clone below, split above this fraction of the "
+                                 "scene extent (largest scale)")
+    split_into: int = Field(default=2, ge=2, le=8, description="Gaussians a split one becomes")
+    min_opacity: float = Field(default=0.005, ge=0, lt=1, description="prune below this opacity")
+    reset_opacity_every: int = Field(default=3000, ge=1, description="reset opacities to reset_opacity_to this often "
+                                     "(during densification; unlike gsplat 1.5.3's DefaultStrategy, it does happen)")
+    reset_opacity_to: float = Field(default=0.01, gt=0, lt=1)
+    max_screen_radius: float = Field(default=20.0, gt=0, description="after the first opacity reset, prune Gaussians "
+                                     "whose screen radius exceeds this many pixels")
+
+
 # --- the whole configuration ---------------------------------------------------------------------------------------
 
 class LiftConfig(Settings):
