@@ -224,6 +224,27 @@ def cmd_bench_raster(args) -> int:
     return 0
 
 
+def cmd_bench_splat(args) -> int:
+    from lift_core.config import TrainingSettings
+    from lift_core.evaluation.registration import colmap_source
+    from lift_core.evaluation.splat_benchmark import splat_benchmark
+
+    if not args.colmap or not Path(args.colmap).is_dir():
+        raise UsageError("--colmap DIR is required (a folder with images/ and sparse/0/); synthetic ablations are not "
+                         "implemented yet")
+    scene = colmap_source(args.colmap, args.size)
+    names = [Path(n).stem for n in sorted(p.name for p in (Path(args.colmap) / "images").iterdir())]
+    test = [names.index(t) for t in args.test.split(",") if t in names]
+    if len(test) != len(args.test.split(",")):
+        raise UsageError(f"--test {args.test}: names not among the scene's images ({', '.join(names)})")
+    settings = TrainingSettings(vanilla_iterations=args.iterations, distortion_iterations=0, use_distortion_field=False,
+                                eval_every=100, sh_degree=0, checkpoint_every=10**9,
+                                densification={"start": 200, "stop": args.iterations, "every": 100,
+                                               "reset_opacity_every": 10**9})
+    _emit(splat_benchmark(scene, test, settings, args.seconds), args.json)
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="lift3d", description="LiftImage3D as a workflow: one image to 3D Gaussians.")
     sub = parser.add_subparsers(dest="command", required=True)
@@ -280,6 +301,15 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--repeats", type=int, default=5)
     p.add_argument("--json", action="store_true")
     p.set_defaults(func=cmd_bench_raster)
+
+    p = bench.add_parser("splat", help="train vanilla 3DGS on a COLMAP scene with true cameras, score held-out views")
+    p.add_argument("--colmap", metavar="DIR", help="a scene folder with images/ and sparse/0/")
+    p.add_argument("--test", default="0002,0005,0008", help="held-out image names (without extension)")
+    p.add_argument("--size", type=int, default=384, help="longest image side")
+    p.add_argument("--iterations", type=int, default=100000, help="iteration cap")
+    p.add_argument("--seconds", type=float, default=600.0, help="time budget (the run stops when it is spent)")
+    p.add_argument("--json", action="store_true")
+    p.set_defaults(func=cmd_bench_splat)
 
     p = bench.add_parser("calibration", help="depth calibration on synthetic depth: paper vs published variant")
     p.add_argument("--seed", type=int, default=0)

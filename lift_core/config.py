@@ -254,6 +254,39 @@ class DensificationSettings(Settings):
                                      "whose screen radius exceeds this many pixels")
 
 
+class TrainingSettings(Settings):
+    """Distortion-aware 3DGS training: a vanilla stage, then one with the distortion field (paper: 3k + 14k)."""
+
+    vanilla_iterations: int = Field(default=3000, ge=0, description="stage 1: canonical Gaussians only")
+    distortion_iterations: int = Field(default=14000, ge=0, description="stage 2: with the distortion field")
+    lr_means: float = Field(default=1.6e-4, gt=0, description="times the scene extent (3DGS)")
+    lr_scales: float = Field(default=5e-3, gt=0)
+    lr_quats: float = Field(default=1e-3, gt=0)
+    lr_opacity: float = Field(default=5e-2, gt=0)
+    lr_sh: float = Field(default=2.5e-3, gt=0, description="DC; higher degrees get a twentieth")
+    lr_field_planes: float = Field(default=1.6e-3, gt=0)
+    lr_field_mlp: float = Field(default=1.6e-4, gt=0)
+    lambda_dssim: float = Field(default=0.2, ge=0, le=1, description="RGB loss = (1 - l) L1 + l D-SSIM")
+    w_lpips: float = Field(default=0.0, ge=0, description="LPIPS weight (needs the LPIPS weights)")
+    w_depth: float = Field(default=0.1, ge=0, description="L1 against the calibrated depth, relative to its mean")
+    w_tv: float = Field(default=1e-3, ge=0, description="plane total variation and stamp smoothness")
+    w_distort: float = Field(default=0.01, ge=0, description="L_distort: offsets at the input stamp pulled to zero")
+    input_view_weight: float = Field(default=3.0, ge=1, description="sampling weight of the input view")
+    sh_degree: int = Field(default=3, ge=0, le=3)
+    sh_up_every: int = Field(default=1000, ge=1, description="raise the SH degree every this many iterations")
+    background: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    eval_every: int = Field(default=500, ge=1)
+    checkpoint_every: int = Field(default=500, ge=1)
+    seed: int = Field(default=0, ge=0)
+    use_distortion_field: bool = Field(default=True, description="ablation: False trains vanilla 3DGS throughout")
+    use_l_distort: bool = Field(default=True, description="ablation: False drops L_distort")
+    one_axis_stamp: bool = Field(default=False, description="ablation: stamps collapse to one axis (t_i = frame "
+                                 "order, t_j = 0)")
+    use_depth: bool = Field(default=True, description="ablation: False drops the depth loss")
+    densification: DensificationSettings = Field(default_factory=DensificationSettings)
+    field: DistortionFieldSettings = Field(default_factory=DistortionFieldSettings)
+
+
 # --- the whole configuration ---------------------------------------------------------------------------------------
 
 class LiftConfig(Settings):

@@ -1,0 +1,249 @@
+"""Distortion-aware 3DGS training (paper, stage 4): a vanilla stage on canonical Gaussians, then a stage in which the
+distortion field offsets the Gaussians per generated frame. Only the canonical Gaussians are returned.
+
+Loss per iteration (one view): (1 - l) L1 + l D-SSIM on RGB, + w_lpips LPIPS, + w_depth L1 on depth (where a
+calibrated depth is given, relative to its mean), + w_tv (plane TV + stamp smoothness), + w_distort L_distort.
+A killed run resumes from its last checkpoint (the full state: Gaussians, field, optimisers, step, random state).
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from lift_core.config import TrainingSettings
+from lift_core.evaluation.metrics import psnr, ssim
+from lift_core.splatting.densify import DensifyStats, densify_and_prune, remap_adam_state, reset_opacity
+from lift_core.splatting.distortion import DistortionField, l_distort
+from lift_core.splatting.gaussians import Gaussians, sh_to_rgb
+from lift_core.splatting.rasterize import rasterize
+
+PARAMS = ("means", "quats", "log_scales", "opacity_logits", "sh")
+
+
+@dataclass
+class TrainView:
+    """One training or evaluation view: image [H, W, 3] float in [0, 1], c2w [4, 4], K [3, 3], stamp [2], optional
+    calibrated z-depth [H, W] (0 = unknown)."""
+
+    image: torch.Tensor
+    c2w: torch.Tensor
+    K: torch.Tensor
+    stamp: torch.Tensor = field(default_factory=lambda: torch.zeros(2))
+    depth: torch.Tensor | None = None
+    is_input: bool = False
+
+
+def render_view(g: Gaussians, view: TrainView, background: torch.Tensor, offsets: dict | None = None):
+    """Render Gaussians (optionally offset by the distortion field) into a view; returns the rasterizer output."""
+    means, quats, log_scales = g.means, g.quats, g.log_scales
+    if offsets is not None:
+        means = means + offsets["position"]
+        quats = quats + offsets["rotation"]
+        log_scales = log_scales + offsets["log_scale"]
+    w2c = torch.linalg.inv(view.c2w)
+    colors = sh_to_rgb(g.sh, means - view.c2w[:3, 3], g.sh_degree)
+    H, W = view.image.shape[:2]
+    return rasterize(means, quats, torch.exp(log_scales), torch.sigmoid(g.opacity_logits), colors, w2c, view.K, W, H,
+                     background)
+
+
+class Trainer:
+    def __init__(self, gaussians: Gaussians, views: list[TrainView], settings: TrainingSettings, scene_extent: float,
+                 checkpoint: str | Path | None = None, eval_views: list[TrainView] | None = None,
+                 lpips: Callable | None = None, progress: Callable[[int, int, dict], None] | None = None):
+        if not views:
+            raise ValueError("training needs at least one view")
+        self.s = settings
+        self.views = views
+        self.eval_views = eval_views or []
+        self.extent = scene_extent
+        self.checkpoint = Path(checkpoint) if checkpoint else None
+        self.lpips = lpips
+        self.progress = progress
+        self.g = gaussians
+        for name in PARAMS:
+            setattr(self.g, name, torch.nn.Parameter(getattr(self.g, name).detach().clone()))
+        self.g.sh_degree = 0
+        self.background = torch.tensor(settings.background)
+        self.rng = torch.Generator().manual_seed(settings.seed)
+        torch.manual_seed(settings.seed)
+        self.field = None
+        if settings.use_distortion_field and settings.distortion_iterations > 0:
+            pts = self.g.means.detach()
+            pad = 0.05 * (pts.max(0).values - pts.min(0).values)
+            aabb = torch.stack([pts.min(0).values - pad, pts.max(0).values + pad])
+            self.field = DistortionField(settings.field, aabb)
+        self.optimizer = self._gaussian_optimizer()
+        self.field_optimizer = None if self.field is None else torch.optim.Adam([
+            {"params": [p for n, p in self.field.named_parameters() if n.startswith("grids")],
+             "lr": settings.lr_field_planes},
+            {"params": [p for n, p in self.field.named_parameters() if not n.startswith("grids")],
+             "lr": settings.lr_field_mlp},
+        ])
+        self.stats = DensifyStats.zeros(len(self.g))
+        weights = torch.tensor([settings.input_view_weight if v.is_input else 1.0 for v in views])
+        self.view_weights = weights / weights.sum()
+        self.step = 0
+        self.log: dict = {"loss": [], "eval": [], "gaussians": [], "nan_skips": 0, "resumed_from": None}
+        self.started = time.perf_counter()
+        if self.checkpoint is not None and self.checkpoint.is_file():
+            self._load()
+
+    # --- optimisation state -------------------------------------------------------------------------------------
+
+    def _gaussian_optimizer(self) -> torch.optim.Adam:
+        s = self.s
+        return torch.optim.Adam([
+            {"params": [self.g.means], "lr": s.lr_means * self.extent, "name": "means"},
+            {"params": [self.g.quats], "lr": s.lr_quats, "name": "quats"},
+            {"params": [self.g.log_scales], "lr": s.lr_scales, "name": "log_scales"},
+            {"params": [self.g.opacity_logits], "lr": s.lr_opacity, "name": "opacity_logits"},
+            {"params": [self.g.sh], "lr": s.lr_sh, "name": "sh"},
+        ], eps=1e-15)
+
+    def _state(self) -> dict:
+        return {"step": self.step, "gaussians": {n: getattr(self.g, n).detach() for n in PARAMS},
+                "sh_degree": self.g.sh_degree, "optimizer": self.optimizer.state_dict(),
+                "field": None if self.field is None else self.field.state_dict(),
+                "field_optimizer": None if self.field_optimizer is None else self.field_optimizer.state_dict(),
+                "stats": (self.stats.grad_sum, self.stats.count, self.stats.max_radius), "rng": self.rng.get_state(),
+                "torch_rng": torch.get_rng_state(), "log": self.log}
+
+    def save(self) -> None:
+        """Write the full training state atomically (a crash mid-write keeps the previous checkpoint)."""
+        if self.checkpoint is None:
+            return
+        tmp = self.checkpoint.with_suffix(".tmp")
+        torch.save(self._state(), tmp)
+        tmp.replace(self.checkpoint)
+
+    def _load(self) -> None:
+        state = torch.load(self.checkpoint, map_location="cpu", weights_only=True)
+        for n in PARAMS:
+            setattr(self.g, n, torch.nn.Parameter(state["gaussians"][n].clone()))
+        self.g.sh_degree = state["sh_degree"]
+        self.optimizer = self._gaussian_optimizer()
+        self.optimizer.load_state_dict(state["optimizer"])
+        if self.field is not None and state["field"] is not None:
+            self.field.load_state_dict(state["field"])
+            self.field_optimizer.load_state_dict(state["field_optimizer"])
+        self.stats = DensifyStats(*state["stats"])
+        self.rng.set_state(state["rng"])
+        torch.set_rng_state(state["torch_rng"])
+        self.step = state["step"]
+        self.log = state["log"]
+        self.log["resumed_from"] = self.step
+
+    # --- one iteration --------------------------------------------------------------------------------------------
+
+    def _stamp(self, view: TrainView) -> torch.Tensor:
+        if self.s.one_axis_stamp:
+            index = self.views.index(view) if view in self.views else 0
+            return torch.tensor([2.0 * index / max(len(self.views) - 1, 1) - 1.0, 0.0])
+        return view.stamp
+
+    def _iteration(self) -> dict:
+        s = self.s
+        distortion_stage = self.field is not None and self.step >= s.vanilla_iterations
+        view = self.views[int(torch.multinomial(self.view_weights, 1, generator=self.rng))]
+        offsets = self.field(self.g.means, self._stamp(view)) if distortion_stage else None
+        out = render_view(self.g, view, self.background, offsets)
+        out.info.means2d.retain_grad()
+        l1 = (out.rgb - view.image).abs().mean()
+        loss = (1 - s.lambda_dssim) * l1 + s.lambda_dssim * (1 - ssim(out.rgb, view.image))
+        terms = {"l1": l1.item()}
+        if s.w_lpips > 0 and self.lpips is not None:
+            lp = self.lpips(out.rgb, view.image).mean()
+            loss = loss + s.w_lpips * lp
+            terms["lpips"] = lp.item()
+        if s.use_depth and s.w_depth > 0 and view.depth is not None:
+            known = (view.depth > 0) & (out.alpha > 0.5)
+            if known.any():
+                d = ((out.depth - view.depth).abs()[known]).mean() / view.depth[known].mean()
+                loss = loss + s.w_depth * d
+                terms["depth"] = d.item()
+        if distortion_stage:
+            reg = self.field.regularisers()
+            loss = loss + s.w_tv * (reg["plane_tv"] + reg["stamp_smoothness"])
+            if s.use_l_distort and s.w_distort > 0:
+                ld = l_distort(self.field, self.g.means)
+                loss = loss + s.w_distort * ld
+                terms["l_distort"] = ld.item()
+        self.optimizer.zero_grad(set_to_none=True)
+        if self.field_optimizer is not None:
+            self.field_optimizer.zero_grad(set_to_none=True)
+        if not torch.isfinite(loss):
+            self.log["nan_skips"] += 1          # NaN guard: skip the step, keep the state
+            return {"loss": float("nan")}
+        loss.backward()
+        grads_ok = all(p.grad is None or torch.isfinite(p.grad).all() for p in (getattr(self.g, n) for n in PARAMS))
+        if not grads_ok:
+            self.log["nan_skips"] += 1
+            return {"loss": loss.item()}
+        H, W = view.image.shape[:2]
+        if out.info.means2d.grad is not None:
+            self.stats.accumulate(out.info.means2d.grad * torch.tensor([W / 2, H / 2]), out.info.radii)
+        self.optimizer.step()
+        if distortion_stage:
+            self.field_optimizer.step()
+        return {"loss": loss.item(), **terms}
+
+    def _densify(self) -> None:
+        d = self.s.densification
+        step = self.step
+        if not (d.start <= step <= d.stop) or step == 0:
+            return
+        if step % d.every == 0:
+            old = [getattr(self.g, n) for n in PARAMS]
+            new_g, source = densify_and_prune(self.g, self.stats, d, self.extent,
+                                              prune_large=step > d.reset_opacity_every, generator=self.rng)
+            new = [torch.nn.Parameter(getattr(new_g, n)) for n in PARAMS]
+            for n, p in zip(PARAMS, new):
+                setattr(self.g, n, p)
+            remap_adam_state(self.optimizer, old, new, source)
+            self.stats = DensifyStats.zeros(len(self.g))
+        if step % d.reset_opacity_every == 0:
+            reset_opacity(self.g, d.reset_opacity_to)
+
+    def evaluate(self) -> dict:
+        """PSNR and SSIM of the canonical Gaussians on the evaluation views (no distortion offsets)."""
+        if not self.eval_views:
+            return {}
+        with torch.no_grad():
+            outs = [render_view(self.g, v, self.background).rgb.clamp(0, 1) for v in self.eval_views]
+            return {"psnr": float(np.mean([psnr(o, v.image) for o, v in zip(outs, self.eval_views)])),
+                    "ssim": float(np.mean([float(ssim(o, v.image)) for o, v in zip(outs, self.eval_views)]))}
+
+    def train(self, max_seconds: float | None = None) -> tuple[Gaussians, dict]:
+        """Run to the end (or `max_seconds`); return (canonical Gaussians, training log)."""
+        s = self.s
+        total = s.vanilla_iterations + s.distortion_iterations
+        while self.step < total:
+            terms = self._iteration()
+            self.step += 1
+            with torch.no_grad():
+                self._densify()
+                if self.step % s.sh_up_every == 0 and self.g.sh_degree < s.sh_degree:
+                    self.g.sh_degree += 1
+            if self.step % 50 == 0 or self.step == total:
+                self.log["loss"].append({"step": self.step, **terms})
+                self.log["gaussians"].append({"step": self.step, "count": len(self.g)})
+            if self.step % s.eval_every == 0 or self.step == total:
+                self.log["eval"].append({"step": self.step, "seconds": round(time.perf_counter() - self.started, 1),
+                                         **self.evaluate()})
+            if self.progress is not None:
+                self.progress(self.step, total, terms)
+            if self.step % s.checkpoint_every == 0:
+                self.save()
+            if max_seconds is not None and time.perf_counter() - self.started > max_seconds:
+                self.log["stopped_early_at"] = self.step
+                break
+        self.save()
+        canonical = Gaussians(*(getattr(self.g, n).detach().clone() for n in PARAMS), sh_degree=self.g.sh_degree)
+        return canonical, self.log

@@ -1,0 +1,62 @@
+"""Trainer: it fits a synthetic view, resumes from its checkpoint, guards against NaN, and returns canonical Gaussians."""
+
+import numpy as np
+import torch
+
+from lift_core.config import RenderSettings, SceneSettings, TrainingSettings
+from lift_core.synthetic import default_intrinsics, make_scene, render
+from lift_core.splatting.gaussians import from_points
+from lift_core.splatting.trainer import Trainer, TrainView
+
+RS = RenderSettings(width=32, height=32, supersample=1)
+
+
+def tiny_problem():
+    scene = make_scene(SceneSettings(seed=2))
+    K = default_intrinsics(RS)
+    view = render(scene, np.eye(4), K, RS)
+    rays = np.stack(np.meshgrid(np.arange(32) + 0.5, np.arange(32) + 0.5), -1).reshape(-1, 2)
+    pts = np.concatenate([(rays - 16) / K[0, 0], np.ones((1024, 1))], 1) * view.depth.reshape(-1, 1)
+    gaussians = from_points(pts[::4], np.full((256, 3), 128, np.uint8))
+    train_view = TrainView(torch.from_numpy(view.rgb).float() / 255, torch.eye(4), torch.from_numpy(K).float(),
+                           depth=torch.from_numpy(view.depth), is_input=True)
+    return gaussians, train_view
+
+
+SETTINGS = TrainingSettings(vanilla_iterations=30, distortion_iterations=20, eval_every=10, checkpoint_every=10,
+                            densification={"start": 10, "stop": 40, "every": 10, "reset_opacity_every": 1000},
+                            field={"spatial_resolution": 8, "stamp_resolution": 4, "features": 4, "hidden": 8})
+
+
+def test_training_reduces_the_error_and_returns_canonical_gaussians(tmp_path):
+    gaussians, view = tiny_problem()
+    trainer = Trainer(gaussians, [view], SETTINGS, scene_extent=4.0, eval_views=[view])
+    start = trainer.evaluate()["psnr"]
+    result, log = trainer.train()
+    assert trainer.step == 50 and log["eval"][-1]["psnr"] > start + 3
+    assert not any(p.requires_grad for p in (result.means, result.sh))
+    assert log["nan_skips"] == 0 and [g["count"] for g in log["gaussians"]][-1] == len(result)
+
+
+def test_a_killed_run_resumes_from_its_checkpoint(tmp_path):
+    gaussians, view = tiny_problem()
+    ckpt = tmp_path / "train.pt"
+    first = Trainer(gaussians, [view], SETTINGS, 4.0, checkpoint=ckpt)
+    first.train(max_seconds=0.0)           # stops after one iteration, as a killed run would leave it
+    assert ckpt.is_file()
+    gaussians2, _ = tiny_problem()
+    second = Trainer(gaussians2, [view], SETTINGS, 4.0, checkpoint=ckpt)
+    assert second.step == first.step and second.log["resumed_from"] == first.step
+    assert torch.equal(second.g.means, first.g.means.detach())
+    second.train()
+    assert second.step == 50
+
+
+def test_nan_loss_is_skipped_not_applied():
+    gaussians, view = tiny_problem()
+    broken = TrainView(view.image * float("nan"), view.c2w, view.K)
+    trainer = Trainer(gaussians, [broken], SETTINGS.model_copy(update={"vanilla_iterations": 3,
+                                                                       "distortion_iterations": 0}), 4.0)
+    before = trainer.g.means.detach().clone()
+    trainer.train()
+    assert trainer.log["nan_skips"] == 3 and torch.equal(trainer.g.means.detach(), before)
