@@ -14,7 +14,7 @@ import cv2
 import numpy as np
 import torch
 
-from lift_core.cameras import c2w_to_w2c, intrinsics, make_c2w, pixel_rays, quat_wxyz_to_rotmat_torch, rotmat_to_quat_wxyz
+from lift_core.cameras import c2w_to_w2c, intrinsics, make_c2w, pixel_rays, quat_wxyz_to_rotmat, rotmat_to_quat_wxyz
 from lift_core.config import AlignmentSettings
 from lift_core.matching.base import PairPointmaps
 
@@ -283,12 +283,12 @@ def global_alignment(pairs: list[PairPointmaps], c2w0: np.ndarray, depth0: np.nd
     def loss_fn():
         q = torch.where(not_root.bool(), q_v, identity_q)
         t = t_v * not_root * tscale
-        R_v = quat_wxyz_to_rotmat_torch(q)
+        R_v = quat_wxyz_to_rotmat(q)
         d = torch.exp(log_d + log_dscale[:, None, None])
         X = torch.einsum("nij,nhwj->nhwi", R_v, rays * d[..., None])
         X = X + t[:, None, None, :]
         s = torch.exp(log_s - log_s.mean() + log_s0.mean())
-        R_e = quat_wxyz_to_rotmat_torch(q_e)
+        R_e = quat_wxyz_to_rotmat(q_e)
         Y_i = s[:, None, None, None] * torch.einsum("eij,ehwj->ehwi", R_e, P_i / unit) + tscale * t_e[:, None, None, :]
         Y_j = s[:, None, None, None] * torch.einsum("eij,ehwj->ehwi", R_e, P_j / unit) + tscale * t_e[:, None, None, :]
         # Residuals relative to the point's current depth: pointmaps err in proportion to depth, far points must not
@@ -314,7 +314,7 @@ def global_alignment(pairs: list[PairPointmaps], c2w0: np.ndarray, depth0: np.nd
     with torch.no_grad():
         end_loss = float(loss_fn())
         q = torch.where(not_root.bool(), q_v, identity_q)
-        R = quat_wxyz_to_rotmat_torch(q).numpy()
+        R = quat_wxyz_to_rotmat(q).numpy()
         t = (t_v * not_root).numpy() * tscale * unit
         depth = (torch.exp(log_d + log_dscale[:, None, None]).numpy() * unit) * valid0
     c2w = make_c2w(R, t)

@@ -3,12 +3,14 @@
 Internal convention: OpenCV axes (x right, y down, z forward), poses as 4x4 camera-to-world float64 (`c2w`),
 intrinsics `K` in pixels for the resolution of the image they accompany, pixel centres at +0.5 (COLMAP's convention:
 the centre of pixel (col, row) is the continuous point (col + 0.5, row + 0.5)).
-All functions are batched over leading dimensions and work on numpy arrays.
+All functions are batched over leading dimensions and work on numpy arrays; `quat_wxyz_to_rotmat` also takes torch
+tensors (differentiable) for the optimisers.
 """
 
 from __future__ import annotations
 
 import numpy as np
+import torch
 
 # OpenCV camera axes expressed in OpenGL/nerfstudio camera axes (x right, y up, z back) and back: the same flip.
 _FLIP_YZ = np.diag([1.0, -1.0, -1.0, 1.0])
@@ -40,18 +42,28 @@ def c2w_to_w2c(c2w) -> np.ndarray:
 w2c_to_c2w = c2w_to_w2c
 
 
-def quat_wxyz_to_rotmat(q) -> np.ndarray:
-    """Return rotation matrices [..., 3, 3] from Hamilton quaternions [..., 4] (w, x, y, z); q is normalised first."""
-    q = _as_f64(q)
-    norm = np.linalg.norm(q, axis=-1, keepdims=True)
-    if np.any(norm < 1e-12):
-        raise ValueError("quaternion of zero length: cannot convert to a rotation")
-    w, x, y, z = np.moveaxis(q / norm, -1, 0)
-    return np.stack(
+def quat_wxyz_to_rotmat(q):
+    """Return rotation matrices [..., 3, 3] from Hamilton quaternions [..., 4] (w, x, y, z); q is normalised first.
+
+    Works on numpy arrays (float64; a zero quaternion is an error) and on torch tensors (differentiable, dtype kept;
+    a zero quaternion is clamped), so the optimisers and the conversions share one formula.
+    """
+    if isinstance(q, torch.Tensor):
+        xp = torch
+        q = q / q.norm(dim=-1, keepdim=True).clamp_min(1e-12)
+    else:
+        xp = np
+        q = _as_f64(q)
+        norm = np.linalg.norm(q, axis=-1, keepdims=True)
+        if np.any(norm < 1e-12):
+            raise ValueError("quaternion of zero length: cannot convert to a rotation")
+        q = q / norm
+    w, x, y, z = (q[..., i] for i in range(4))
+    return xp.stack(
         [
-            np.stack([1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)], -1),
-            np.stack([2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)], -1),
-            np.stack([2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)], -1),
+            xp.stack([1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)], -1),
+            xp.stack([2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)], -1),
+            xp.stack([2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)], -1),
         ],
         -2,
     )
@@ -268,18 +280,3 @@ def interpolate_pose(c2w_a, c2w_b, t: float) -> np.ndarray:
     centre = (1 - t) * c2w_a[:3, 3] + t * c2w_b[:3, 3]
     return make_c2w(quat_wxyz_to_rotmat(q), centre)
 
-
-def quat_wxyz_to_rotmat_torch(q):
-    """Differentiable torch version of `quat_wxyz_to_rotmat`: [..., 4] (w, x, y, z) -> [..., 3, 3]; q is normalised."""
-    import torch
-
-    q = q / q.norm(dim=-1, keepdim=True).clamp_min(1e-12)
-    w, x, y, z = q.unbind(-1)
-    return torch.stack(
-        [
-            torch.stack([1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)], -1),
-            torch.stack([2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)], -1),
-            torch.stack([2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)], -1),
-        ],
-        -2,
-    )

@@ -146,3 +146,14 @@ def test_interpolate_pose_halfway_is_half_the_rotation_and_the_midpoint():
     assert C.rotation_angle_deg(mid[:3, :3], b[:3, :3]) == pytest.approx(45.0)
     assert np.allclose(mid[:3, 3], [1.0, 0.0, 2.0])
     assert np.allclose(C.interpolate_pose(a, b, 1.0), b)
+
+
+def test_quaternion_to_rotation_on_torch_matches_numpy_and_is_differentiable(rng):
+    import torch
+
+    q = rng.normal(size=(10, 4))
+    qt = torch.tensor(q, requires_grad=True)
+    Rt = C.quat_wxyz_to_rotmat(qt)
+    assert np.abs(Rt.detach().numpy() - C.quat_wxyz_to_rotmat(q)).max() < 1e-12
+    Rt.sum().backward()
+    assert qt.grad is not None and torch.isfinite(qt.grad).all()

@@ -11,6 +11,7 @@ from dataclasses import dataclass
 
 import torch
 
+from lift_core.cameras import quat_wxyz_to_rotmat
 from lift_core.config import DensificationSettings
 from lift_core.splatting.gaussians import Gaussians
 
@@ -35,12 +36,6 @@ class DensifyStats:
         self.max_radius[seen] = torch.maximum(self.max_radius[seen], radii[seen].to(self.max_radius.dtype))
 
 
-def _quat_rotmat(q: torch.Tensor) -> torch.Tensor:
-    from lift_core.cameras import quat_wxyz_to_rotmat_torch
-
-    return quat_wxyz_to_rotmat_torch(q)
-
-
 def densify_and_prune(g: Gaussians, stats: DensifyStats, settings: DensificationSettings, scene_extent: float,
                       prune_large: bool, generator: torch.Generator | None = None) -> tuple[Gaussians, torch.Tensor]:
     """Return (new Gaussians, source [N'] int: the old index each new Gaussian continues, -1 for a new one).
@@ -61,7 +56,7 @@ def densify_and_prune(g: Gaussians, stats: DensifyStats, settings: Densification
         # split: sample k new centres from each Gaussian's own distribution
         std = g.scales[split].repeat(k, 1)
         samples = torch.randn(std.shape, generator=generator) * std
-        R = _quat_rotmat(g.quats[split]).repeat(k, 1, 1)
+        R = quat_wxyz_to_rotmat(g.quats[split]).repeat(k, 1, 1)
         new_means = torch.einsum("nij,nj->ni", R, samples) + g.means[split].repeat(k, 1)
         split_new = {
             "means": new_means,

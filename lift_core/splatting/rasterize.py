@@ -15,7 +15,7 @@ from dataclasses import dataclass
 
 import torch
 
-from lift_core.cameras import quat_wxyz_to_rotmat_torch
+from lift_core.cameras import quat_wxyz_to_rotmat
 
 ALPHA_MAX = 0.999
 ALPHA_MIN = 1.0 / 255.0
@@ -65,7 +65,7 @@ def project(means, quats, scales, opacities, viewmat, K, width: int, height: int
     zs = torch.where(valid, z, torch.ones_like(z))
     fx, fy, cx, cy = K[0, 0], K[1, 1], K[0, 2], K[1, 2]
     means2d = torch.stack([fx * x / zs + cx, fy * y / zs + cy], -1)
-    R = quat_wxyz_to_rotmat_torch(quats)
+    R = quat_wxyz_to_rotmat(quats)
     M = R * scales[:, None, :]                                   # R S
     cov_world = M @ M.transpose(1, 2)
     cov_cam = R_w2c @ cov_world @ R_w2c.T
