@@ -42,3 +42,16 @@ def test_synth_writes_images_depth_and_cameras(tmp_path, capsys):
     # A second run into the same folder must not overwrite what is there.
     assert main(["synth", "--scene", "3", "--out", str(out), "--size", "64"]) == 2
     assert "already holds images" in capsys.readouterr().err
+
+
+def test_doctor_reports_backends_and_missing_checkpoints(tmp_path, capsys):
+    config = tmp_path / "c.yaml"
+    config.write_text(f"depth: {{backend: onnx, checkpoint: {tmp_path / 'absent.onnx'}}}\n")
+    assert main(["doctor", "--config", str(config), "--json"]) == 0
+    rows = last_json(capsys)["backends"]
+    assert rows["matching:flow"]["ok"] and rows["rasterizer:torch"]["ok"]
+    assert rows["checkpoint:depth"] == {"ok": False, "why": f"{tmp_path / 'absent.onnx'} does not exist"}
+    import torch
+
+    if not torch.cuda.is_available():
+        assert rows["rasterizer:gsplat"]["ok"] is False and "needs CUDA" in rows["rasterizer:gsplat"]["why"]
