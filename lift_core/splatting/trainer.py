@@ -54,6 +54,10 @@ def render_view(g: Gaussians, view: TrainView, background: torch.Tensor, offsets
 
 
 class Trainer:
+    """Trains `gaussians` in place (their tensors become the optimised parameters) on `views`; see the module
+    docstring. `checkpoint` is a file path: an existing one is resumed from, and it is rewritten every
+    `checkpoint_every` iterations and at the end."""
+
     def __init__(self, gaussians: Gaussians, views: list[TrainView], settings: TrainingSettings, scene_extent: float,
                  checkpoint: str | Path | None = None, eval_views: list[TrainView] | None = None,
                  lpips: Callable | None = None, progress: Callable[[int, int, dict], None] | None = None):
