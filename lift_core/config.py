@@ -14,6 +14,8 @@ from typing import Any, Literal
 import yaml
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
 
+from lift_core.matching.pairs import PAIR_GRAPH_PATTERN
+
 
 class ConfigError(ValueError):
     """A settings file or value a user wrote is wrong; the message names the file, the key and what is allowed."""
@@ -178,7 +180,7 @@ class MatchingSettings(Settings):
         default="flow", description="flow: weight-free optical flow + essential matrix + triangulation; mast3r: the "
         "paper's matcher (optional install, local checkpoint); oracle: synthetic ground truth (tests)"
     )
-    pairs: str = Field(default="chain", pattern=r"^(chain|star|complete|window-[1-9][0-9]*)$",
+    pairs: str = Field(default="chain", pattern=PAIR_GRAPH_PATTERN,
                        description="pair graph: chain (paper), star (published code), window-K, complete")
     pointmap_size: int = Field(default=64, ge=16, le=1024, description="longest side of the pointmaps, pixels")
     image_size: int = Field(default=512, ge=64, le=4096, description="longest side the matcher sees (flow, mast3r)")

@@ -10,7 +10,7 @@ from lift_core.alignment import (
     procrustes,
     register,
 )
-from lift_core.cameras import axis_angle_to_rotmat, c2w_to_w2c, intrinsics, make_c2w, pixel_rays
+from lift_core.cameras import axis_angle_to_rotmat, intrinsics, make_c2w, pixel_rays
 from lift_core.config import AlignmentSettings, RenderSettings, SceneSettings, TrajectorySettings
 from lift_core.evaluation.registration import registration_errors
 from lift_core.matching import MatchingError, pair_graph, run_matcher

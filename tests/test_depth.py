@@ -123,3 +123,13 @@ def test_calibration_rejects_a_map_of_the_wrong_kind():
     depth = np.linspace(1.0, 6.0, 400, dtype=np.float32).reshape(20, 20)
     with pytest.raises(CalibrationError, match="not positive.*check that its kind"):
         calibrate(depth * 2.0, "disparity", depth)   # a depth map mislabelled as disparity
+
+
+def test_oracle_depth_returns_truth_as_depth_and_checks_the_size():
+    from lift_core.depth.oracle import OracleDepth
+
+    truth = np.linspace(1, 2, 12, dtype=np.float32).reshape(3, 4)
+    out = OracleDepth(truth).estimate(np.zeros((3, 4, 3), np.uint8))
+    assert out.kind == "depth" and np.array_equal(out.map, truth)
+    with pytest.raises(ValueError, match="oracle depth is"):
+        OracleDepth(truth).estimate(np.zeros((4, 4, 3), np.uint8))

@@ -17,7 +17,7 @@ import numpy as np
 from lift_core.alignment import procrustes, register
 from lift_core.cameras import rotation_angle_deg, scale_intrinsics
 from lift_core.config import AlignmentSettings, MatchingSettings, RenderSettings, SceneSettings, TrajectorySettings
-from lift_core.matching import pair_graph, run_matcher
+from lift_core.matching import make_matcher, pair_graph, run_matcher
 from lift_core.matching.pairs import chain_predecessor
 
 
@@ -96,23 +96,17 @@ def _resized(scene: GroundTruthScene, size: int | None) -> GroundTruthScene:
     return GroundTruthScene(scene.name, images, scene.c2w, scale_intrinsics(scene.K, (W, H), new), scene.predecessor)
 
 
-def make_matcher(settings: MatchingSettings, scene: GroundTruthScene | None = None):
-    """Return the matcher named by `settings.backend` (the oracle needs a scene with depth)."""
-    if settings.backend == "flow":
-        from lift_core.matching.flow import FlowMatcher
+def _matcher(settings: MatchingSettings, scene: GroundTruthScene):
+    """The configured matcher; the oracle is built here from the scene's true depth and cameras."""
+    if settings.backend != "oracle":
+        return make_matcher(settings)
+    from lift_core.matching.oracle import OracleMatcher
 
-        return FlowMatcher(settings.pointmap_size, settings.image_size, settings.focal_prior_px)
-    if settings.backend == "oracle":
-        from lift_core.matching.oracle import OracleMatcher
-
-        if scene is None or scene.depth is None:
-            raise ValueError("the oracle matcher needs ground-truth depth: use it with a synthetic scene")
-        H, W = scene.images.shape[1:3]
-        s = settings.pointmap_size / max(H, W)
-        return OracleMatcher(scene.depth, scene.c2w, scene.K, (round(W * s), round(H * s)))
-    from lift_core.matching.mast3r import Mast3rMatcher
-
-    return Mast3rMatcher(settings)
+    if scene.depth is None:
+        raise ValueError("the oracle matcher needs ground-truth depth: use it with a synthetic scene")
+    H, W = scene.images.shape[1:3]
+    s = settings.pointmap_size / max(H, W)
+    return OracleMatcher(scene.depth, scene.c2w, scene.K, (round(W * s), round(H * s)))
 
 
 def registration_errors(c2w_est: np.ndarray, c2w_gt: np.ndarray) -> dict:
@@ -135,7 +129,7 @@ def registration_errors(c2w_est: np.ndarray, c2w_gt: np.ndarray) -> dict:
 
 def run_registration_benchmark(scene: GroundTruthScene, matching: MatchingSettings, alignment: AlignmentSettings) -> dict:
     """Match and align `scene`'s frames; return the benchmark row (counts, errors, focal error, seconds)."""
-    matcher = make_matcher(matching, scene)
+    matcher = _matcher(matching, scene)
     pairs = pair_graph(matching.pairs, scene.predecessor)
     calls = []
     start = time.perf_counter()

@@ -7,7 +7,7 @@ from lift_core.generation.base import ClipRequest, FrameGenerator, run_plan
 __all__ = ["ClipRequest", "FrameGenerator", "make_generator", "run_plan"]
 
 
-def make_generator(settings, depth_estimator=None, median_depth: float | None = None) -> FrameGenerator:
+def make_generator(settings, depth_estimator=None) -> FrameGenerator:
     """Return the generator named by `settings.backend` (GenerationSettings). `warp` takes the anchor's depth from
     `depth_estimator` (the depth stage's protocol), scaled to `settings.warp_median_depth`. The oracle is built by
     callers that hold a synthetic scene."""
@@ -20,7 +20,7 @@ def make_generator(settings, depth_estimator=None, median_depth: float | None = 
 
         def depth_of(anchor):
             mono = depth_estimator.estimate(anchor)
-            return depth_with_median(mono.map, mono.kind, median_depth or settings.warp_median_depth)
+            return depth_with_median(mono.map, mono.kind, settings.warp_median_depth)
 
         return WarpGenerator(depth_of)
     if settings.backend == "motionctrl":

@@ -13,9 +13,7 @@ import torch
 
 from lift_core.cameras import quat_wxyz_to_rotmat
 from lift_core.config import DensificationSettings
-from lift_core.splatting.gaussians import Gaussians
-
-PARAMS = ("means", "quats", "log_scales", "opacity_logits", "sh")
+from lift_core.splatting.gaussians import PARAMS, Gaussians
 
 
 @dataclass

@@ -197,18 +197,13 @@ def rasterize_tiles(means, quats, scales, opacities, colors, viewmat, K, width: 
     n_tiles = len(by_len)
     rgb_parts, acc_parts, depth_parts, id_parts = [], [], [], []
     while i < n_tiles:
-        L = int(per_tile[by_len[i]])
+        # tiles are in increasing list length, so the batch's last tile sets its padded length
         j = i + 1
-        while j < n_tiles:
-            L_next = int(per_tile[by_len[j]])
-            if (j - i + 1) * ts * ts * max(L_next, 1) > settings.max_elements:
-                break
-            L = L_next
+        while j < n_tiles and (j - i + 1) * ts * ts * max(int(per_tile[by_len[j]]), 1) <= settings.max_elements:
             j += 1
         batch = by_len[i:j]
-        L = int(per_tile[batch].max()) if len(batch) else 0
+        L = int(per_tile[batch].max())
         B = len(batch)
-        pix = origin[batch][:, None, :] + local_pix[None]                      # [B, P, 2]
         if L == 0:
             rgb_b = background.expand(B, ts * ts, 3)
             acc_b = torch.zeros(B, ts * ts, dtype=means.dtype)

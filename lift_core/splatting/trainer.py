@@ -20,10 +20,8 @@ from lift_core.config import TrainingSettings
 from lift_core.evaluation.metrics import psnr, ssim
 from lift_core.splatting.densify import DensifyStats, densify_and_prune, remap_adam_state, reset_opacity
 from lift_core.splatting.distortion import DistortionField, l_distort
-from lift_core.splatting.gaussians import Gaussians, sh_to_rgb
+from lift_core.splatting.gaussians import PARAMS, Gaussians, sh_to_rgb
 from lift_core.splatting.rasterize import rasterize
-
-PARAMS = ("means", "quats", "log_scales", "opacity_logits", "sh")
 
 
 @dataclass
