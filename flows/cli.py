@@ -245,6 +245,100 @@ def cmd_bench_splat(args) -> int:
     return 0
 
 
+def cmd_lift(args) -> int:
+    """Lift one image with the `lift` flow; exit 0 when every stage finished, 1 when a stage failed, 2 on bad input."""
+    from lift_core.config import with_overrides
+    from lift_core.images import read_input_image
+
+    config = load_config(args.config)
+    if args.set:
+        config = with_overrides(config, args.set)
+    read_input_image(args.image, config.input.min_side, config.input.max_side)   # fail before Prefect starts
+    from lift_core.pipeline import missing_checkpoints
+
+    missing = missing_checkpoints(config)
+    if missing:
+        raise UsageError("missing checkpoints:\n  " + "\n  ".join(missing))
+    from prefect.task_runners import ThreadPoolTaskRunner
+
+    from flows.lift import LiftOptions, lift
+
+    options = LiftOptions(config=args.config, set=args.set or [], workspace=args.workspace, out=args.out)
+    flow = lift.with_options(task_runner=ThreadPoolTaskRunner(max_workers=args.workers)) if args.workers else lift
+    state = flow(args.image, options, return_state=True)
+    if not state.is_completed():
+        try:
+            state.result()
+        except Exception as exc:  # noqa: BLE001 - the flow's failure is reported, whatever it is
+            print(f"lift3d lift: the run failed: {type(exc).__name__}: {exc}", file=sys.stderr)
+        print("lift3d lift: finished stages are kept in the workspace; run the same command again to resume",
+              file=sys.stderr)
+        _emit({"status": "failed", "state": state.name}, args.json)
+        return 1
+    report = state.result()
+    out = Path(report["out"])
+    summary = {"status": "ok", "out": str(out), "ply": str(out / "gaussians.ply"), "video": str(out / "video.mp4"),
+               "report": str(out / "report.md"), "seconds": report["seconds"],
+               "gaussians": report["counts"]["gaussians"], "views": report["counts"]["views"],
+               "stages": {row["stage"]: row["state"] for row in report["stages"]}}
+    _emit(summary, args.json)
+    return 0
+
+
+def _run_folder_report(run: str) -> dict:
+    path = Path(run) / "report.json"
+    if not path.is_file():
+        raise UsageError(f"{run}: not a lift run folder (no report.json); pass the --out folder of `lift3d lift`")
+    return json.loads(path.read_text())
+
+
+def cmd_render(args) -> int:
+    """Render a run folder's Gaussians along its video loop (another frame count or width if asked) into an mp4."""
+    import numpy as np
+
+    from lift_core.cameras import intrinsics, nerfstudio_to_c2w
+    from lift_core.config import LiftConfig
+    from lift_core.export import render_path, video_path, write_mp4
+    from lift_core.splatting.gaussians import load_ply
+    from lift_core.trajectory import plan_trajectory
+    from tasks.progress import ProgressBar
+
+    run = Path(args.run)
+    report = _run_folder_report(args.run)
+    config = validate_settings(LiftConfig, report["settings"], f"{run / 'report.json'}")
+    g = load_ply(run / "gaussians.ply", sh_degree=config.training.sh_degree)
+    cameras = json.loads((run / "transforms.json").read_text())
+    c2w = np.stack([nerfstudio_to_c2w(np.array(f["transform_matrix"])) for f in cameras["frames"]])
+    width = args.width or cameras["w"]
+    height = round(width * cameras["h"] / cameras["w"])
+    s = width / cameras["w"]
+    K = intrinsics(cameras["fl_x"] * s, cameras["fl_y"] * s, cameras["cx"] * s, cameras["cy"] * s)
+    frames = args.frames or config.output.video_frames
+    path = video_path(plan_trajectory(config.trajectory), c2w, frames, args.sweep or config.output.video_sweep)
+    video = render_path(g, path, K, width, height, config.training.background, ProgressBar("render"))
+    out = Path(args.out) if args.out else run / f"video-{frames}.mp4"
+    write_mp4(out, video, args.fps or config.output.video_fps)
+    _emit({"video": str(out), "frames": frames, "size": [width, height]}, args.json)
+    return 0
+
+
+def cmd_export(args) -> int:
+    """Convert a run's (or any) 3DGS PLY to another format."""
+    from lift_core.splatting.gaussians import load_ply, save_ply, save_splat
+
+    source = Path(args.source)
+    ply = source / "gaussians.ply" if source.is_dir() else source
+    if not ply.is_file():
+        raise UsageError(f"{args.source}: no gaussians.ply there; pass a lift run folder or a 3DGS PLY file")
+    g = load_ply(ply)
+    out = Path(args.out)
+    if out.exists() and not args.overwrite:
+        raise UsageError(f"{out}: exists; choose another path or pass --overwrite")
+    {"splat": save_splat, "ply": save_ply}[args.format](g, out)
+    _emit({"out": str(out), "format": args.format, "gaussians": len(g)}, args.json)
+    return 0
+
+
 def _importable(module: str) -> tuple[bool, str]:
     import importlib.util
 
@@ -327,6 +421,35 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--overwrite", action="store_true")
     p.add_argument("--json", action="store_true")
     p.set_defaults(func=cmd_generate)
+
+    p = sub.add_parser("lift", help="lift one image to 3D Gaussians (the lift flow)")
+    p.add_argument("image", help="the photo (8-bit RGB PNG or JPEG)")
+    p.add_argument("--config", default="cpu-small", help="config preset or YAML file (default: cpu-small)")
+    p.add_argument("--set", action="append", metavar="KEY=VALUE", help="override a setting, e.g. "
+                   "training.vanilla_iterations=200 (repeatable)")
+    p.add_argument("--out", help="run folder (default: <workspace>/runs/<image stem>-<digest>)")
+    p.add_argument("--workspace", help="workspace folder (default: $LIFT3D_WORKSPACE or ~/.cache/lift3d)")
+    p.add_argument("--workers", type=int, help="parallel tasks (default 4)")
+    p.add_argument("--json", action="store_true")
+    p.set_defaults(func=cmd_lift)
+
+    p = sub.add_parser("render", help="render a lift run's Gaussians along its video loop into an mp4")
+    p.add_argument("run", help="a lift run folder")
+    p.add_argument("--frames", type=int, help="frames in the loop (default: the run's output.video_frames)")
+    p.add_argument("--width", type=int, help="video width (height follows the aspect)")
+    p.add_argument("--sweep", type=float, help="how far towards the clips' ends the loop reaches (0-1]")
+    p.add_argument("--fps", type=int)
+    p.add_argument("--out", help="mp4 path (default: <run>/video-<frames>.mp4)")
+    p.add_argument("--json", action="store_true")
+    p.set_defaults(func=cmd_render)
+
+    p = sub.add_parser("export", help="write a run's (or any 3DGS PLY's) Gaussians as .splat or PLY")
+    p.add_argument("source", help="a lift run folder or a 3DGS PLY file")
+    p.add_argument("--format", choices=["splat", "ply"], default="splat")
+    p.add_argument("--out", required=True, help="output file")
+    p.add_argument("--overwrite", action="store_true")
+    p.add_argument("--json", action="store_true")
+    p.set_defaults(func=cmd_export)
 
     p = sub.add_parser("doctor", help="which backends, checkpoints, CUDA and gsplat are usable here, and why not")
     p.add_argument("--config", help="config YAML or preset whose checkpoints are checked")

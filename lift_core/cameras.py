@@ -224,6 +224,12 @@ def intrinsics(fx: float, fy: float, cx: float, cy: float) -> np.ndarray:
     return np.array([[fx, 0.0, cx], [0.0, fy, cy], [0.0, 0.0, 1.0]])
 
 
+def intrinsics_from_fov(width: int, height: int, fov_x_deg: float) -> np.ndarray:
+    """Return K [3, 3] of a width x height image with a horizontal field of view: square pixels, centred."""
+    f = 0.5 * width / np.tan(np.radians(fov_x_deg) / 2)
+    return intrinsics(f, f, width / 2, height / 2)
+
+
 def scale_intrinsics(K, from_size: tuple[int, int], to_size: tuple[int, int]) -> np.ndarray:
     """Return K [..., 3, 3] for an image resized from `from_size` to `to_size` (both (width, height)).
 

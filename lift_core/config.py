@@ -27,6 +27,28 @@ class Settings(BaseModel):
     model_config = ConfigDict(frozen=True, extra="forbid")
 
 
+# --- the input image and the run's outputs ---------------------------------------------------------------------
+
+class InputSettings(Settings):
+    """How a user's photo becomes the input view: checked, centre-cropped to the aspect of width x height, resized.
+    Every stage works at this resolution (the generated frames are stored at it)."""
+
+    width: int = Field(default=1024, ge=32, le=4096, description="working width in pixels (paper: 1024)")
+    height: int = Field(default=576, ge=32, le=4096, description="working height in pixels (paper: 576)")
+    min_side: int = Field(default=64, ge=16, description="photos with a shorter side are refused")
+    max_side: int = Field(default=8192, ge=64, description="photos with a longer side are refused (downscale first)")
+
+
+class OutputSettings(Settings):
+    """What a lift run writes besides the Gaussians: the novel-view video and the depth previews."""
+
+    video_frames: int = Field(default=72, ge=2, le=10000, description="frames of the novel-view video (one loop)")
+    video_fps: int = Field(default=24, ge=1, le=120)
+    video_sweep: float = Field(default=0.8, gt=0, le=1.0, description="how far towards each direction's last view "
+                               "the video's loop reaches (1 = the clips' ends)")
+    depth_previews: int = Field(default=6, ge=0, le=1000, description="views whose depth is written as a PNG preview")
+
+
 # --- stage 1: articulated trajectory -----------------------------------------------------------------------------
 
 DirectionName = Literal["left", "right", "up", "down"]
@@ -187,6 +209,10 @@ class MatchingSettings(Settings):
     focal_prior_px: float | None = Field(
         default=None, gt=0, description="flow: focal length in pixels of the input size; None = self-calibrate"
     )
+    focal_from_input: bool = Field(
+        default=False, description="flow, in a lift: take the focal the input view is assumed to have "
+        "(generation.fov_x_deg) as the prior instead of self-calibrating (small generated motions hide the focal)"
+    )
     checkpoint: str | None = Field(default=None, description="mast3r: checkpoint file or model folder")
     allow_pickle: bool = Field(default=False, description="mast3r: allow a pickled checkpoint (only for trusted files)")
     device: str = Field(default="cpu", description="torch device of learned matchers")
@@ -278,6 +304,8 @@ class TrainingSettings(Settings):
     sh_up_every: int = Field(default=1000, ge=1, description="raise the SH degree every this many iterations")
     background: tuple[float, float, float] = (0.0, 0.0, 0.0)
     eval_every: int = Field(default=500, ge=1)
+    holdout_every: int = Field(default=0, ge=0, description="lift: every k-th generated view is held out of training "
+                               "and scored in the log (0 = train on all views)")
     checkpoint_every: int = Field(default=500, ge=1)
     seed: int = Field(default=0, ge=0)
     use_distortion_field: bool = Field(default=True, description="ablation: False trains vanilla 3DGS throughout")
@@ -303,6 +331,9 @@ class LiftConfig(Settings):
     matching: MatchingSettings = Field(default_factory=MatchingSettings)
     alignment: AlignmentSettings = Field(default_factory=AlignmentSettings)
     depth: DepthSettings = Field(default_factory=DepthSettings)
+    training: TrainingSettings = Field(default_factory=TrainingSettings)
+    input: InputSettings = Field(default_factory=InputSettings)
+    output: OutputSettings = Field(default_factory=OutputSettings)
 
 
 CONFIG_DIR = Path(__file__).resolve().parent.parent / "configs"
@@ -357,6 +388,29 @@ def load_config(source: str | Path) -> LiftConfig:
         raise ConfigError(f"{path}: the top level must be a mapping of stage names to settings")
     data.setdefault("name", path.stem)
     return validate_settings(LiftConfig, data, str(path))
+
+
+def with_overrides(config: LiftConfig, assignments: list[str] | tuple[str, ...]) -> LiftConfig:
+    """Return `config` with `key.path=value` assignments applied (values parsed as YAML: numbers, booleans, lists);
+    raise ConfigError naming the assignment when it is malformed or the result is invalid."""
+    data = config.model_dump(mode="json")
+    for assignment in assignments:
+        key, sep, raw = assignment.partition("=")
+        parts = key.strip().split(".")
+        if not sep or not all(parts):
+            raise ConfigError(f"--set {assignment!r}: expected key=value, e.g. training.vanilla_iterations=200")
+        node = data
+        for depth, part in enumerate(parts[:-1]):
+            if not isinstance(node.get(part), dict):
+                where = ".".join(parts[:depth + 1])
+                raise ConfigError(f"--set {assignment!r}: '{where}' is not a settings section; sections: "
+                                  f"{', '.join(k for k, v in node.items() if isinstance(v, dict))}")
+            node = node[part]
+        try:
+            node[parts[-1]] = yaml.safe_load(raw)
+        except yaml.YAMLError as exc:
+            raise ConfigError(f"--set {assignment!r}: the value is not valid YAML: {exc}") from None
+    return validate_settings(LiftConfig, data, "--set " + " ".join(assignments))
 
 
 def settings_digest(settings: BaseModel) -> str:

@@ -38,7 +38,9 @@ class Store:
         self.root = str(root)
         self._group = zarr.open_group(self.root, mode="a")
 
-    def image_group(self, digest: str) -> str:
+    @staticmethod
+    def image_group(digest: str) -> str:
+        """The group of the input image whose bytes have this digest."""
         return f"images/{digest}"
 
     def write_array(self, group: str, name: str, array: np.ndarray, chunks: tuple[int, ...] | None = None,
@@ -63,6 +65,16 @@ class Store:
         g = self._group.require_group(group)
         g.attrs.update(attrs)
         g.attrs["complete"] = True
+
+    def set_attrs(self, group: str, **attrs) -> None:
+        """Update a group's descriptive attributes (never `complete`: that is `mark_complete`'s)."""
+        self._group.require_group(group).attrs.update(attrs)
+
+    def group_attrs(self, group: str) -> dict:
+        """Return a complete group's attributes; raise IncompleteError otherwise."""
+        if not self.is_complete(group):
+            raise IncompleteError(f"{self.root}: group {group!r} is not complete; re-run the stage that writes it")
+        return dict(self._group[group].attrs)
 
     def is_complete(self, group: str) -> bool:
         try:

@@ -13,7 +13,7 @@ from functools import lru_cache
 import cv2
 import numpy as np
 
-from lift_core.cameras import intrinsics, pixel_rays
+from lift_core.cameras import intrinsics_from_fov, pixel_rays
 from lift_core.config import RenderSettings, SceneSettings
 
 _EPS = 1e-6
@@ -80,8 +80,7 @@ def make_scene(settings: SceneSettings) -> Scene:
 
 def default_intrinsics(render: RenderSettings) -> np.ndarray:
     """Return the K [3, 3] of rendered views: square pixels, principal point at the image centre."""
-    f = 0.5 * render.width / np.tan(np.radians(render.fov_x_deg) / 2)
-    return intrinsics(f, f, render.width / 2, render.height / 2)
+    return intrinsics_from_fov(render.width, render.height, render.fov_x_deg)
 
 
 # --- ray casting -------------------------------------------------------------------------------------------------

@@ -3,9 +3,18 @@
 from __future__ import annotations
 
 import os
+import tempfile
 from pathlib import Path
 
 import pytest
+
+# Prefect in tests: a private home (SQLite database of the ephemeral server started on first use), no API URL, quiet
+# logs. Set before any test module imports prefect, so every flow run in the session shares one ephemeral server.
+os.environ.setdefault("PREFECT_HOME", tempfile.mkdtemp(prefix="lift3d-prefect-"))
+os.environ.pop("PREFECT_API_URL", None)
+os.environ.setdefault("PREFECT_SERVER_ANALYTICS_ENABLED", "false")
+os.environ.setdefault("PREFECT_LOGGING_LEVEL", "WARNING")
+os.environ.setdefault("PREFECT_SERVER_EPHEMERAL_STARTUP_TIMEOUT_SECONDS", "180")
 
 REPO = Path(__file__).resolve().parent.parent
 
@@ -25,3 +34,9 @@ def shared_data() -> Path:
 @pytest.fixture(scope="session")
 def fountain(shared_data) -> Path:
     return shared_data / "strecha-fountain-p11"
+
+
+@pytest.fixture(scope="session")
+def photo() -> Path:
+    """The photograph bundled with the repository (scikit-image's coffee.png, CC0)."""
+    return REPO / "docs" / "examples" / "coffee.png"

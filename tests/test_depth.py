@@ -119,6 +119,15 @@ def test_calibration_recovers_exact_depth_from_an_affine_disparity():
     assert np.abs(out - depth).max() < 1e-4 and info["space"] == "disparity"
 
 
+def test_calibration_ignores_a_flat_majority_of_the_map():
+    # A weak prior is constant over most of the image (its background): the scale comes from the rest.
+    depth = np.full((20, 20), 5.0, np.float32)
+    depth[14:] = np.linspace(1.0, 4.0, 120, dtype=np.float32).reshape(6, 20)
+    mono = 2.0 / depth + 0.1
+    out, info = calibrate(mono, "disparity", depth)
+    assert abs(info["scale"] - 0.5) < 1e-4 and np.abs(out - depth).max() < 1e-3
+
+
 def test_calibration_rejects_a_map_of_the_wrong_kind():
     depth = np.linspace(1.0, 6.0, 400, dtype=np.float32).reshape(20, 20)
     with pytest.raises(CalibrationError, match="not positive.*check that its kind"):

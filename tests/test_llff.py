@@ -5,9 +5,9 @@ import numpy as np
 import pytest
 
 from lift_core.cameras import c2w_to_llff, project_points
+from lift_core.config import DirectionSettings
 from lift_core.evaluation.llff import read_llff
 from lift_core.trajectory import direction_motion
-from lift_core.config import DirectionSettings
 
 
 def write_fixture(root, n=5, W=80, H=60, f=70.0):

@@ -4,9 +4,9 @@ import numpy as np
 import torch
 
 from lift_core.config import RenderSettings, SceneSettings, TrainingSettings
-from lift_core.synthetic import default_intrinsics, make_scene, render
 from lift_core.splatting.gaussians import from_points
 from lift_core.splatting.trainer import Trainer, TrainView
+from lift_core.synthetic import default_intrinsics, make_scene, render
 
 RS = RenderSettings(width=32, height=32, supersample=1)
 

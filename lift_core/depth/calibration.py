@@ -28,7 +28,10 @@ def median_scale_shift(target: np.ndarray, source: np.ndarray) -> tuple[float, f
     """
     t_hat = target - np.median(target)
     s_hat = source - np.median(source)
-    keep = np.abs(s_hat) >= np.median(np.abs(s_hat))
+    # A map constant over most pixels (a weak prior's flat background) has median |s_hat| = 0: those pixels carry no
+    # ratio at all and are left out too.
+    floor = 1e-6 * float(np.abs(source).max() + 1e-12)
+    keep = (np.abs(s_hat) >= np.median(np.abs(s_hat))) & (np.abs(s_hat) > floor)
     if keep.sum() < 10:
         raise CalibrationError("the monocular map is constant over the calibration pixels; nothing to fit")
     scale = float(np.median(t_hat[keep] / s_hat[keep]))

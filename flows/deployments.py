@@ -1,0 +1,24 @@
+"""Deployments of the flows, two ways:
+
+- `python -m flows.deployments` serves them from this process (`serve`: no work pool needed; stop with Ctrl-C);
+- `prefect deploy --all` registers the ones in prefect.yaml with the `lift3d-process` work pool, run by
+  `prefect worker start --pool lift3d-process`.
+
+Then `prefect deployment run 'lift/lift' --param image=/abs/path/photo.jpg` lifts a photo; the `options` parameter
+(config, set, workspace, out: see flows.lift.LiftOptions) is a pydantic model that Prefect validates.
+"""
+
+from __future__ import annotations
+
+from prefect import serve
+
+from flows.lift import lift
+
+
+def deployments() -> list:
+    return [lift.to_deployment(name="lift", description="lift one image to 3D Gaussians (cpu-small by default)",
+                               tags=["lift3d"])]
+
+
+if __name__ == "__main__":
+    serve(*deployments())

@@ -1,0 +1,130 @@
+"""The `lift` flow: one image to canonical 3D Gaussians and the run folder's files (DESIGN.md sections 1 and 8).
+
+    plan -> clips, level by level (a level's clips in parallel) -> depth -> matching -> alignment -> calibration
+    -> training -> video -> export -> report
+
+Every stage is a cached task (tasks/): a re-run reuses what is finished, a changed setting re-runs that stage and what
+follows. Stages tagged `gpu` (generation, depth, matching, training) obey a Prefect tag concurrency limit named `gpu`
+when one exists (`prefect concurrency-limit create gpu 1`).
+"""
+
+from __future__ import annotations
+
+import time
+from pathlib import Path
+
+from prefect import flow
+from prefect.artifacts import create_progress_artifact, update_progress_artifact
+from prefect.task_runners import ThreadPoolTaskRunner
+from pydantic import BaseModel, Field
+
+from lift_core.config import LiftConfig, load_config, with_overrides
+from lift_core.images import read_input_image
+from lift_core.trajectory import Plan, plan_trajectory
+from tasks.outputs import export, render_video
+from tasks.report import build_report, write_report
+from tasks.stages import (
+    align,
+    calibrate_depth,
+    estimate_depth,
+    generate_clip,
+    in_workspace,
+    ingest_image,
+    match_pairs,
+    train,
+)
+from tasks.workspace import StageRef, Workspace
+
+
+class LiftOptions(BaseModel):
+    """Options of a lift besides the image (the deployment's parameters)."""
+
+    config: str = Field(default="cpu-small", description="a preset in configs/ or a YAML file")
+    set: list[str] = Field(default_factory=list, description="overrides, key.path=value (YAML values)")
+    workspace: str | None = Field(default=None, description="workspace folder (default $LIFT3D_WORKSPACE or "
+                                  "~/.cache/lift3d); runs sharing one reuse each other's finished stages")
+    out: str | None = Field(default=None, description="run folder (default <workspace>/runs/<image stem>-<digest>)")
+
+
+def resolve_config(options: LiftOptions) -> LiftConfig:
+    return with_overrides(load_config(options.config), options.set) if options.set else load_config(options.config)
+
+
+def run_folder(options: LiftOptions, ws: Workspace, image: str, digest: str) -> Path:
+    return Path(options.out).expanduser().resolve() if options.out else \
+        Path(ws.root) / "runs" / f"{Path(image).stem}-{digest[:8]}"
+
+
+class StageLog:
+    """Runs stage tasks, keeps each one's final state name (Completed, Cached, ...) and wall time, and moves the
+    flow's progress artifact."""
+
+    def __init__(self, ws: Workspace, total: int):
+        self.ws = ws
+        self.rows: list[dict] = []
+        self.total = total
+        self.progress = create_progress_artifact(progress=0.0, key="lift-progress", description="stages finished")
+
+    def _advance(self, name: str, state, started: float) -> None:
+        self.rows.append({"stage": name, "state": state.name, "seconds": round(time.perf_counter() - started, 3)})
+        update_progress_artifact(self.progress, progress=100.0 * len(self.rows) / self.total)
+
+    def run(self, name: str, stage_task, *args) -> StageRef:
+        started = time.perf_counter()
+        state = in_workspace(stage_task, self.ws)(*args, return_state=True)
+        self._advance(name, state, started)
+        return state.result()
+
+    def run_parallel(self, name: str, stage_task, calls: list[tuple]) -> list[StageRef]:
+        started = time.perf_counter()
+        bound = in_workspace(stage_task, self.ws)
+        futures = [bound.submit(*args) for args in calls]
+        results = []
+        for args, future in zip(calls, futures):
+            future.wait()
+            self._advance(f"{name} {args[3]}", future.state, started)
+            results.append(future.state.result())
+        return results
+
+
+def generate_clips(log: StageLog, ws: Workspace, image: StageRef, plan: Plan, config: LiftConfig) -> list[StageRef]:
+    """Generate every clip, level by level; a clip's anchor is its parent clip (level 1: the input image)."""
+    done: dict[str, StageRef] = {}
+    for level in plan.levels_of_clips():
+        calls = [(ws, image, done[c.parent] if c.parent else image, c.id, config) for c in level]
+        for clip, ref in zip(level, log.run_parallel("clip", generate_clip, calls)):
+            done[clip.id] = ref
+    return [done[c.id] for c in plan.clips]
+
+
+@flow(name="lift", task_runner=ThreadPoolTaskRunner(max_workers=4), log_prints=True)
+def lift(image: str, options: LiftOptions = LiftOptions()) -> dict:
+    """Lift one image; return the run report (also written to <run folder>/report.json and report.md)."""
+    started = time.perf_counter()
+    config = resolve_config(options)
+    _, digest = read_input_image(image, config.input.min_side, config.input.max_side)
+    ws = Workspace.open(options.workspace)
+    out = run_folder(options, ws, image, digest)
+    plan = plan_trajectory(config.trajectory)
+    log = StageLog(ws, total=len(plan.clips) + 8)
+
+    inp = log.run("input", ingest_image, ws, str(Path(image).resolve()), digest, config.input)
+    clips = generate_clips(log, ws, inp, plan, config)
+    mono = log.run("depth", estimate_depth, ws, inp, clips, config)
+    matches = log.run("matching", match_pairs, ws, inp, clips, config)
+    registration = log.run("alignment", align, ws, inp, matches, clips, config)
+    calibrated = log.run("calibration", calibrate_depth, ws, inp, mono, registration, config)
+    gaussians = log.run("training", train, ws, inp, clips, registration, calibrated, config)
+    video = log.run("video", render_video, ws, inp, gaussians, registration, config)
+    files = log.run("export", export, ws, inp, clips, registration, calibrated, gaussians, video, config, str(out))
+
+    from tasks.stages import read_gaussians
+
+    training_log = read_gaussians(ws, gaussians)[1]["log"]
+    refs = {"input": inp, "clips": clips, "mono": mono, "matches": matches, "registration": registration,
+            "calibrated": calibrated, "gaussians": gaussians, "video": video, "export": files}
+    report = build_report({"source": Path(image).name, "digest": digest, **inp.facts}, config, plan.summary(),
+                          log.rows, refs, training_log, ws.root, time.perf_counter() - started)
+    report["out"] = str(out)
+    write_report(report, out)
+    return report

@@ -1,0 +1,98 @@
+"""Files a lift run hands to other tools: nerfstudio transforms.json, a coloured point-cloud PLY, depth previews, the
+novel-view video (its camera path and the mp4), beside the Gaussians' PLY/.splat (splatting.gaussians) and the COLMAP
+text model (evaluation.colmap)."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import cv2
+import numpy as np
+import torch
+import trimesh
+
+from lift_core.cameras import c2w_to_nerfstudio, interpolate_pose
+from lift_core.splatting.gaussians import Gaussians
+from lift_core.splatting.trainer import TrainView, render_view
+from lift_core.trajectory import Plan
+
+
+def write_transforms_json(path: str | Path, names: list[str], c2w: np.ndarray, K: np.ndarray, width: int,
+                          height: int) -> None:
+    """Write a nerfstudio transforms.json (OpenGL camera axes, one shared PINHOLE camera) for c2w [N, 4, 4]."""
+    frames = [{"file_path": name, "transform_matrix": c2w_to_nerfstudio(c).tolist()} for name, c in zip(names, c2w)]
+    payload = {"camera_model": "OPENCV", "w": width, "h": height, "fl_x": float(K[0, 0]), "fl_y": float(K[1, 1]),
+               "cx": float(K[0, 2]), "cy": float(K[1, 2]), "k1": 0.0, "k2": 0.0, "p1": 0.0, "p2": 0.0,
+               "frames": frames}
+    Path(path).write_text(json.dumps(payload, indent=1))
+
+
+def write_point_cloud(path: str | Path, points: np.ndarray, colours: np.ndarray) -> None:
+    """Write points [M, 3] with colours [M, 3] uint8 as a binary PLY point cloud."""
+    rgba = np.concatenate([colours, np.full((len(colours), 1), 255, np.uint8)], axis=1)
+    trimesh.PointCloud(np.asarray(points, np.float64), colors=rgba).export(str(path))
+
+
+def depth_preview(depth: np.ndarray) -> np.ndarray:
+    """Return a [H, W, 3] uint8 RGB colour map of z-depth [H, W] (near = warm), invalid pixels black; the range is
+    the 2nd to 98th percentile of the valid depths, in disparity so near structure gets the contrast."""
+    valid = depth > 0
+    out = np.zeros(depth.shape + (3,), np.uint8)
+    if not valid.any():
+        return out
+    disparity = np.where(valid, 1.0 / np.maximum(depth, 1e-12), 0.0)
+    lo, hi = np.percentile(disparity[valid], [2, 98])
+    scaled = np.clip((disparity - lo) / max(hi - lo, 1e-12), 0, 1)
+    colour = cv2.applyColorMap((scaled * 255).astype(np.uint8), cv2.COLORMAP_INFERNO)
+    out[valid] = cv2.cvtColor(colour, cv2.COLOR_BGR2RGB)[valid]
+    return out
+
+
+def video_path(plan: Plan, c2w: np.ndarray, num_frames: int, sweep: float) -> np.ndarray:
+    """Return a closed camera loop [num_frames, 4, 4] (OpenCV c2w) through the registered views `c2w` [V, 4, 4]: it
+    visits, in turn, the view a fraction `sweep` along each first-level clip (left, up, right, down as planned),
+    rotations by slerp and centres by lerp between them, so it sweeps the region the clips cover."""
+    keys = []
+    for clip in (c for c in plan.clips if c.level == 1):
+        k = int(round(sweep * (len(clip.views) - 1)))
+        keys.append(c2w[clip.views[max(k, 1)]])
+    if len(keys) == 1:
+        keys = [c2w[0], keys[0]]
+    order = {"left": 0, "up": 1, "right": 2, "down": 3}
+    directions = [c.direction for c in plan.clips if c.level == 1]
+    if len(directions) == len(keys):
+        keys = [k for _, k in sorted(zip(directions, keys), key=lambda dk: order[dk[0]])]
+    poses = []
+    for f in range(num_frames):
+        u = f * len(keys) / num_frames
+        a = int(u)
+        poses.append(interpolate_pose(keys[a], keys[(a + 1) % len(keys)], u - a))
+    return np.stack(poses)
+
+
+def render_path(gaussians: Gaussians, path: np.ndarray, K: np.ndarray, width: int, height: int,
+                background: tuple[float, float, float], on_frame=None) -> np.ndarray:
+    """Render the Gaussians along `path` [F, 4, 4] (c2w) with K for width x height; return [F, H, W, 3] uint8."""
+    frames = np.zeros((len(path), height, width, 3), np.uint8)
+    bg = torch.tensor(background, dtype=torch.float32)
+    blank = torch.zeros(height, width, 3)
+    with torch.no_grad():
+        for f, c2w in enumerate(path):
+            view = TrainView(blank, torch.from_numpy(c2w).float(), torch.from_numpy(np.asarray(K)).float())
+            rgb = render_view(gaussians, view, bg).rgb.clamp(0, 1)
+            frames[f] = (rgb.numpy() * 255 + 0.5).astype(np.uint8)
+            if on_frame is not None:
+                on_frame(f + 1, len(path))
+    return frames
+
+
+def write_mp4(path: str | Path, frames: np.ndarray, fps: int) -> None:
+    """Encode frames [F, H, W, 3] uint8 RGB as an MPEG-4 (mp4v) video; raise RuntimeError if OpenCV cannot."""
+    F, H, W = frames.shape[:3]
+    writer = cv2.VideoWriter(str(path), cv2.VideoWriter_fourcc(*"mp4v"), fps, (W, H))
+    if not writer.isOpened():
+        raise RuntimeError(f"{path}: OpenCV cannot write mp4 video here (no FFMPEG backend)")
+    for frame in frames:
+        writer.write(cv2.cvtColor(frame, cv2.COLOR_RGB2BGR))
+    writer.release()

@@ -1,0 +1,75 @@
+"""Reading a user's input image: checks with messages that name the file, the problem and the fix, then the crop and
+resize to the working resolution every stage sees.
+
+Accepted: an 8-bit RGB (or BGR-stored) PNG, JPEG, WebP, TIFF or BMP that decodes completely, with sides between
+`InputSettings.min_side` and `InputSettings.max_side`. Refused: anything else (not an image, truncated, alpha channel,
+16-bit, grayscale, too small or too large), before any stage runs.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+from lift_core.store import content_digest
+
+
+class ImageError(ValueError):
+    """An input image cannot be used; the message names the file, what is wrong and how to fix it."""
+
+
+_SAVE_AS_RGB = "save it as an 8-bit RGB PNG or JPEG"
+
+
+def _is_truncated(data: bytes) -> bool:
+    """True when a PNG lacks its IEND chunk or a JPEG its end-of-image marker (a partial download or copy)."""
+    if data.startswith(b"\x89PNG\r\n\x1a\n"):
+        return b"IEND" not in data[-64:]
+    if data.startswith(b"\xff\xd8"):
+        return b"\xff\xd9" not in data[-64:]
+    return False
+
+
+def read_input_image(path: str | Path, min_side: int = 64, max_side: int = 8192) -> tuple[np.ndarray, str]:
+    """Return (image [H, W, 3] uint8 RGB, SHA-256 hex digest of the file's bytes); raise ImageError if it is unusable."""
+    p = Path(path).expanduser()
+    if not p.is_file():
+        raise ImageError(f"{p}: no such file; pass the path of a photo (PNG or JPEG)")
+    data = p.read_bytes()
+    if _is_truncated(data):
+        raise ImageError(f"{p}: the file is truncated (it ends before the image data does); copy or download it again")
+    image = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_UNCHANGED)
+    if image is None:
+        raise ImageError(f"{p}: not a readable image (or a corrupt one); pass a PNG or JPEG photo")
+    if image.ndim == 2 or (image.ndim == 3 and image.shape[2] == 1):
+        raise ImageError(f"{p}: a grayscale image; the models need colour: {_SAVE_AS_RGB}")
+    if image.shape[2] == 4:
+        raise ImageError(f"{p}: has an alpha channel (RGBA); flatten it onto a background and {_SAVE_AS_RGB}")
+    if image.dtype != np.uint8:
+        bits = 8 * image.dtype.itemsize
+        raise ImageError(f"{p}: {bits}-bit per channel ({image.dtype}); convert it to 8 bits per channel and "
+                         f"{_SAVE_AS_RGB}")
+    H, W = image.shape[:2]
+    if min(H, W) < min_side:
+        raise ImageError(f"{p}: {W}x{H} is too small (shortest side < {min_side} pixels); use a larger photo")
+    if max(H, W) > max_side:
+        raise ImageError(f"{p}: {W}x{H} is too large (longest side > {max_side} pixels); downscale it first, or raise "
+                         "input.max_side")
+    return cv2.cvtColor(image, cv2.COLOR_BGR2RGB), content_digest(data)
+
+
+def fit_to_size(image: np.ndarray, width: int, height: int) -> np.ndarray:
+    """Return `image` centre-cropped to the aspect of width x height and resized to it ([height, width, 3] uint8)."""
+    H, W = image.shape[:2]
+    target = width / height
+    if W / H > target:
+        w = int(round(H * target))
+        image = image[:, (W - w) // 2:(W - w) // 2 + w]
+    else:
+        h = int(round(W / target))
+        image = image[(H - h) // 2:(H - h) // 2 + h]
+    interpolation = cv2.INTER_AREA if image.shape[1] > width else cv2.INTER_CUBIC
+    return cv2.resize(image, (width, height), interpolation=interpolation)
+

@@ -1,0 +1,196 @@
+"""The lift pipeline as plain functions, one per stage unit, over arrays and settings (no Prefect, no storage): the
+`tasks` package wraps each in a cached Prefect task, and a notebook can call them directly.
+
+    generate_clip -> estimate_depths -> match_views -> register (lift_core.alignment) -> calibrate_views
+    -> train_gaussians -> render_path / exports (lift_core.export)
+
+Every view is indexed as in the trajectory plan (view 0 = the input image, c2w = identity).
+"""
+
+from __future__ import annotations
+
+import functools
+from collections.abc import Callable
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+
+from lift_core.cameras import intrinsics_from_fov, scale_intrinsics
+from lift_core.config import (
+    DepthSettings,
+    DistortionSettings,
+    GenerationSettings,
+    LiftConfig,
+    MatchingSettings,
+    RenderSettings,
+    SceneSettings,
+    TrainingSettings,
+)
+from lift_core.depth import calibrate, make_depth_estimator
+from lift_core.generation import make_generator
+from lift_core.generation.base import FrameGenerator, clip_request
+from lift_core.matching import make_matcher, pair_graph, run_matcher
+from lift_core.matching.base import PairPointmaps
+from lift_core.splatting.gaussians import Gaussians, from_points
+from lift_core.splatting.trainer import Trainer, TrainView
+from lift_core.trajectory import Clip, Plan
+
+
+def input_K(config: LiftConfig) -> np.ndarray:
+    """K [3, 3] of the input view at the working resolution (the assumed field of view, generation.fov_x_deg)."""
+    return intrinsics_from_fov(config.input.width, config.input.height, config.generation.fov_x_deg)
+
+
+def missing_checkpoints(config: LiftConfig) -> list[str]:
+    """Return one line per file or folder the configured backends need and that does not exist, naming the setting
+    to change; empty when everything is in place (the weight-free backends need nothing)."""
+    from pathlib import Path
+
+    needed = []
+    if config.generation.backend == "motionctrl":
+        m = config.generation.motionctrl
+        needed += [("generation.motionctrl.base_dir", m.base_dir, "the diffusers stable-video-diffusion folder"),
+                   ("generation.motionctrl.checkpoint" if not m.unet_dir else "generation.motionctrl.unet_dir",
+                    m.unet_dir or m.checkpoint, "motionctrl_svd.ckpt or a diffusers MotionCtrl UNet folder")]
+    if config.generation.backend == "frames":
+        needed.append(("generation.frames_dir", config.generation.frames_dir, "a folder with a sub-folder per clip"))
+    if config.depth.backend in ("onnx", "transformers"):
+        what = "a Depth Anything V2 .onnx file" if config.depth.backend == "onnx" else "a Depth Anything V2 folder"
+        needed.append(("depth.checkpoint", config.depth.checkpoint, what))
+    if config.matching.backend == "mast3r":
+        needed.append(("matching.checkpoint", config.matching.checkpoint, "a MASt3R checkpoint file or folder"))
+    lines = []
+    for setting, path, what in needed:
+        if not path:
+            lines.append(f"{setting} is not set: point it at {what} (or choose a weight-free backend)")
+        elif not Path(path).expanduser().exists():
+            lines.append(f"{setting} = {path}: does not exist; point it at {what}")
+    return lines
+
+
+# --- stage 1: frames ---------------------------------------------------------------------------------------------
+
+@functools.lru_cache(maxsize=2)
+def generator_for(generation: GenerationSettings, depth: DepthSettings, scene: SceneSettings,
+                  render: RenderSettings, distortion: DistortionSettings) -> FrameGenerator:
+    """Return the frame generator of the settings, built once per process (a diffusion model loads only once)."""
+    if generation.backend == "oracle":
+        from lift_core.generation.oracle import OracleGenerator
+        from lift_core.synthetic import make_scene
+
+        return OracleGenerator(make_scene(scene), render, distortion)
+    needs_depth = generation.backend == "warp"
+    return make_generator(generation, make_depth_estimator(depth) if needs_depth else None)
+
+
+def generate_clip(plan: Plan, clip: Clip, anchor: np.ndarray, config: LiftConfig) -> tuple[np.ndarray, dict]:
+    """Return (frames [T, H, W, 3] uint8 of `clip`, frame 0 = `anchor`; facts about the generator)."""
+    generator = generator_for(config.generation, config.depth, config.scene, config.render, config.distortion)
+    request = clip_request(plan, clip, anchor, input_K(config), config.generation.seed)
+    frames = generator.generate(request)
+    expected = (len(clip.views),) + anchor.shape
+    if frames.shape != expected or frames.dtype != np.uint8:
+        raise RuntimeError(f"generator {generator.name!r} returned {frames.shape} {frames.dtype} for clip "
+                           f"{clip.id!r}; expected {expected} uint8")
+    frames = frames.copy()
+    frames[0] = anchor
+    return frames, {"backend": generator.name, "weight_free": generator.weight_free}
+
+
+def assemble_views(plan: Plan, image: np.ndarray, clip_frames: dict[str, np.ndarray]) -> np.ndarray:
+    """Return all views [V, H, W, 3] uint8 in plan order from the input image and each clip's frames."""
+    views = np.zeros((plan.num_views,) + image.shape, np.uint8)
+    views[0] = image
+    for clip in plan.clips:
+        views[list(clip.views[1:])] = clip_frames[clip.id][1:]
+    return views
+
+
+# --- stage 3a: monocular depth -----------------------------------------------------------------------------------
+
+def estimate_depths(views: np.ndarray, settings: DepthSettings,
+                    on_view: Callable[[int, int], None] | None = None) -> tuple[np.ndarray, dict]:
+    """Return (relative maps [V, H, W] float32, {"kind", "backend", "weight_free"}) of every view."""
+    estimator = make_depth_estimator(settings)
+    maps, kind = [], None
+    for v, image in enumerate(views):
+        mono = estimator.estimate(image)
+        maps.append(mono.map.astype(np.float32))
+        kind = mono.kind
+        if on_view is not None:
+            on_view(v + 1, len(views))
+    return np.stack(maps), {"kind": kind, "backend": estimator.name, "weight_free": estimator.weight_free}
+
+
+# --- stage 2: matching --------------------------------------------------------------------------------------------
+
+def match_views(views: np.ndarray, plan: Plan, settings: MatchingSettings, K: np.ndarray,
+                on_pair: Callable[[int, int], None] | None = None) -> tuple[list[PairPointmaps], dict]:
+    """Return (pointmaps of the pair graph's pairs, facts about the matcher). With `focal_from_input`, the flow
+    matcher takes K's focal as its prior instead of self-calibrating."""
+    if settings.focal_from_input and settings.focal_prior_px is None:
+        settings = settings.model_copy(update={"focal_prior_px": float(K[0, 0])})
+    H, W = views.shape[1:3]
+    settings = settings.model_copy(update={"image_size": min(settings.image_size, max(H, W))})
+    matcher = make_matcher(settings)
+    pairs = pair_graph(settings.pairs, plan.predecessor)
+    done = [0]
+
+    def count(i, j):
+        done[0] += 1
+        if on_pair is not None:
+            on_pair(done[0], len(pairs))
+
+    result = run_matcher(matcher, views, pairs, on_pair=count)
+    return result, {"backend": matcher.name, "weight_free": matcher.weight_free, "pairs": len(pairs)}
+
+
+# --- stage 3b: calibration ----------------------------------------------------------------------------------------
+
+def calibrate_views(mono: np.ndarray, kind: str, coarse_depth: np.ndarray, conf: np.ndarray,
+                    settings: DepthSettings) -> tuple[np.ndarray, list[dict]]:
+    """Return (calibrated z-depth [V, H, W] float32, 0 = invalid; per-view fit info) of relative maps `mono`
+    [V, H, W] against the registration's coarse depth [V, h, w] and confidences."""
+    out, fits = [], []
+    for v in range(len(mono)):
+        depth, fit = calibrate(mono[v], kind, coarse_depth[v], conf[v], settings.calibration, settings.min_conf)
+        out.append(depth)
+        fits.append({"view": v, **fit})
+    return np.stack(out), fits
+
+
+# --- stage 4: training ----------------------------------------------------------------------------------------------
+
+@dataclass
+class TrainingData:
+    views: list[TrainView]
+    eval_views: list[TrainView]
+    extent: float
+
+
+def training_data(images: np.ndarray, c2w: np.ndarray, K_pointmap: np.ndarray, pointmap_size: tuple[int, int],
+                  depth: np.ndarray, plan: Plan, settings: TrainingSettings) -> TrainingData:
+    """Return the training views (images [V, H, W, 3] uint8 with registered c2w, K scaled to the frames, the plan's
+    stamps and calibrated depth [V, H, W]) and the held-out ones (every `holdout_every`-th generated view)."""
+    H, W = images.shape[1:3]
+    K = torch.from_numpy(scale_intrinsics(K_pointmap, pointmap_size, (W, H))).float()
+    views, held_out = [], []
+    for v in range(len(images)):
+        view = TrainView(torch.from_numpy(images[v]).float() / 255.0, torch.from_numpy(c2w[v]).float(), K,
+                         torch.from_numpy(plan.stamps[v]).float(), torch.from_numpy(depth[v]).float(), v == 0)
+        hold = settings.holdout_every > 0 and v > 0 and v % settings.holdout_every == 0
+        (held_out if hold else views).append(view)
+    centres = c2w[:, :3, 3]
+    extent = float(1.1 * np.linalg.norm(centres - centres.mean(0), axis=1).max())
+    median_depth = float(np.median(depth[depth > 0])) if (depth > 0).any() else 1.0
+    return TrainingData(views, held_out, max(extent, 0.1 * median_depth))
+
+
+def train_gaussians(points: np.ndarray, colours: np.ndarray, data: TrainingData, settings: TrainingSettings,
+                    checkpoint=None, progress=None, lpips=None) -> tuple[Gaussians, dict]:
+    """Initialise Gaussians from the registered points and train them; return (canonical Gaussians, training log).
+    An existing `checkpoint` file is resumed from."""
+    trainer = Trainer(from_points(points, colours), data.views, settings, data.extent, checkpoint=checkpoint,
+                      eval_views=data.eval_views, lpips=lpips, progress=progress)
+    return trainer.train()

@@ -1,0 +1,21 @@
+# Prefect deployments of this project (`prefect deploy --all` from the repository root).
+# Workers: `prefect work-pool create lift3d-process --type process` once, then
+# `prefect worker start --pool lift3d-process` on each machine that has this repository installed.
+name: liftimage3d
+prefect-version: 3.9.4
+
+# The worker runs flows from its own checkout of the repository: set LIFT3D_REPO to it where the worker runs.
+pull:
+  - prefect.deployments.steps.set_working_directory:
+      directory: "{{ $LIFT3D_REPO }}"
+
+deployments:
+  - name: lift
+    description: lift one image to 3D Gaussians (the cpu-small preset unless options.config says otherwise)
+    entrypoint: flows/lift.py:lift
+    tags: [lift3d]
+    parameters:
+      options:
+        config: cpu-small
+    work_pool:
+      name: lift3d-process

@@ -1,0 +1,274 @@
+"""One Prefect task per stage unit of a lift: ingest the image, generate one clip, estimate depth, match the pair
+graph, align, calibrate, train. Each reads its inputs from the Zarr store by reference, calls the plain function of
+lift_core.pipeline, writes its output group (marked complete last) and returns a `StageRef`.
+
+Cache keys (`StageCache`): bump a stage's version when its algorithm changes what it writes.
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+from prefect import get_run_logger, task
+
+from lift_core import pipeline
+from lift_core.alignment import register
+from lift_core.config import InputSettings, LiftConfig
+from lift_core.images import ImageError, fit_to_size, read_input_image
+from lift_core.matching.base import PairPointmaps
+from lift_core.splatting.gaussians import PARAMS, Gaussians
+from lift_core.store import Store
+from lift_core.trajectory import plan_trajectory
+from tasks.progress import ProgressBar
+from tasks.workspace import StageCache, StageRef, Workspace, digest
+
+# Every stage task persists its reference as JSON in the workspace's result storage (bound by `in_workspace`).
+PERSIST = {"persist_result": True, "result_serializer": "json"}
+
+
+def in_workspace(stage_task, ws: Workspace):
+    """Return `stage_task` with its results stored in `ws` (where its cache policy looks for them)."""
+    return stage_task.with_options(result_storage=ws.results)
+
+
+def _frames_source_digest(config: LiftConfig) -> str:
+    """Content digest of the user's clip folder (frames backend), so edited frames re-run what depends on them."""
+    root = Path(config.generation.frames_dir or "")
+    if not root.is_dir():
+        return "missing"
+    entries = sorted(p for p in root.rglob("*") if p.is_file())
+    return digest([[str(p.relative_to(root)), digest(p.read_bytes().hex())] for p in entries])
+
+
+def _generation_parts(config: LiftConfig) -> list:
+    parts = [config.generation, config.input]
+    if config.generation.backend == "warp":
+        parts.append(config.depth)
+    if config.generation.backend == "oracle":
+        parts += [config.scene, config.render, config.distortion]
+    if config.generation.backend == "frames":
+        parts.append(_frames_source_digest(config))
+    return parts
+
+
+def _read(store: Store, ref: StageRef, name: str) -> np.ndarray:
+    return store.read_array(f"{ref.group}/{name}")[0]
+
+
+def clip_frames(ws: Workspace, clips: list[StageRef]) -> dict[str, np.ndarray]:
+    store = ws.store()
+    return {c.facts["clip"]: _read(store, c, "frames") for c in clips}
+
+
+def all_views(ws: Workspace, image: StageRef, clips: list[StageRef], config: LiftConfig) -> np.ndarray:
+    """All views [V, H, W, 3] uint8 in plan order."""
+    return pipeline.assemble_views(plan_trajectory(config.trajectory), _read(ws.store(), image, "image"),
+                                   clip_frames(ws, clips))
+
+
+# --- ingest -------------------------------------------------------------------------------------------------------
+
+INGEST = StageCache(stage="input", version="1", parts=lambda p: [p["digest"], p["settings"]])
+
+
+@task(name="ingest-image", cache_policy=INGEST, **PERSIST)
+def ingest_image(ws: Workspace, path: str, digest: str, settings: InputSettings) -> StageRef:
+    """Check the photo, crop and resize it to the working resolution; store it as `image` [H, W, 3] uint8."""
+    key = INGEST.key(locals())
+    image, found = read_input_image(path, settings.min_side, settings.max_side)
+    if found != digest:
+        raise ImageError(f"{path}: the file changed while it was being lifted; start again")
+    store = ws.store()
+    group = ws.group(digest, "input", key)
+    store.write_array(group, "image", fit_to_size(image, settings.width, settings.height),
+                      attrs={"convention": "uint8 RGB [H, W, 3]"})
+    store.set_attrs(Store.image_group(digest), source=Path(path).name, original_size=[image.shape[1], image.shape[0]])
+    store.mark_complete(group, source=Path(path).name)
+    return StageRef(stage="input", key=key, image=digest, group=group,
+                    facts={"source": Path(path).name, "original_size": [image.shape[1], image.shape[0]]})
+
+
+# --- stage 1: one clip --------------------------------------------------------------------------------------------
+
+GENERATE = StageCache(stage="clip", version="1", parts=lambda p: [p["anchor"].key, p["clip_id"], p["config"].trajectory,
+                                                                 *_generation_parts(p["config"])])
+
+
+@task(name="generate-clip", cache_policy=GENERATE, tags=["gpu"], **PERSIST)
+def generate_clip(ws: Workspace, image: StageRef, anchor: StageRef, clip_id: str, config: LiftConfig) -> StageRef:
+    """Generate clip `clip_id` from its anchor (the input image, or the parent clip's last frame); store `frames`
+    [T, H, W, 3] uint8 chunked per frame, frame 0 = the anchor."""
+    key = GENERATE.key(locals())
+    store = ws.store()
+    plan = plan_trajectory(config.trajectory)
+    clip = plan.clip(clip_id)
+    anchor_frame = _read(store, anchor, "image") if anchor.stage == "input" else _read(store, anchor, "frames")[-1]
+    frames, facts = pipeline.generate_clip(plan, clip, anchor_frame, config)
+    group = ws.group(image.image, "clip", key)
+    store.write_array(group, "frames", frames, attrs={"convention": "uint8 RGB [T, H, W, 3]", "views": list(clip.views)})
+    store.mark_complete(group, clip=clip.id, **facts)
+    return StageRef(stage="clip", key=key, image=image.image, group=group, facts={"clip": clip.id, **facts})
+
+
+# --- stage 3a: monocular depth --------------------------------------------------------------------------------------
+
+DEPTH = StageCache(stage="mono-depth", version="1",
+                   parts=lambda p: [p["image"].key, [c.key for c in p["clips"]], p["config"].depth])
+
+
+@task(name="estimate-depth", cache_policy=DEPTH, tags=["gpu"], **PERSIST)
+def estimate_depth(ws: Workspace, image: StageRef, clips: list[StageRef], config: LiftConfig) -> StageRef:
+    """Monocular depth of every view; store `mono` [V, H, W] float32 with its kind (depth or disparity)."""
+    key = DEPTH.key(locals())
+    views = all_views(ws, image, clips, config)
+    maps, facts = pipeline.estimate_depths(views, config.depth, ProgressBar("depth", get_run_logger()))
+    group = ws.group(image.image, "mono-depth", key)
+    ws.store().write_array(group, "mono", maps, chunks=(1,) + maps.shape[1:], attrs={"kind": facts["kind"]})
+    ws.store().mark_complete(group, **facts)
+    return StageRef(stage="mono-depth", key=key, image=image.image, group=group, facts=facts)
+
+
+# --- stage 2: matching ----------------------------------------------------------------------------------------------
+
+MATCH = StageCache(stage="pointmaps", version="1",
+                   parts=lambda p: [p["image"].key, [c.key for c in p["clips"]], p["config"].matching,
+                                    p["config"].generation.fov_x_deg])
+
+
+@task(name="match-pairs", cache_policy=MATCH, tags=["gpu"], **PERSIST)
+def match_pairs(ws: Workspace, image: StageRef, clips: list[StageRef], config: LiftConfig) -> StageRef:
+    """Pointmaps of the pair graph (chain: each view with its predecessor); store pairs [P, 2] and the pointmaps
+    pts_i, pts_j_in_i [P, h, w, 3], conf_i, conf_j [P, h, w] float32 (each in the pair's first camera)."""
+    key = MATCH.key(locals())
+    views = all_views(ws, image, clips, config)
+    plan = plan_trajectory(config.trajectory)
+    pms, facts = pipeline.match_views(views, plan, config.matching, pipeline.input_K(config),
+                                      ProgressBar("matching", get_run_logger()))
+    store, group = ws.store(), ws.group(image.image, "pointmaps", key)
+    store.write_array(group, "pairs", np.array([[p.i, p.j] for p in pms], np.int64))
+    for name in ("pts_i", "pts_j_in_i", "conf_i", "conf_j"):
+        stacked = np.stack([getattr(p, name) for p in pms]).astype(np.float32)
+        store.write_array(group, name, stacked, chunks=(1,) + stacked.shape[1:])
+    store.mark_complete(group, convention="OpenCV camera frame of each pair's first view; arbitrary scale per pair",
+                        **facts)
+    return StageRef(stage="pointmaps", key=key, image=image.image, group=group, facts=facts)
+
+
+def read_pairs(ws: Workspace, ref: StageRef) -> list[PairPointmaps]:
+    store = ws.store()
+    pairs = _read(store, ref, "pairs")
+    arrays = {n: _read(store, ref, n) for n in ("pts_i", "pts_j_in_i", "conf_i", "conf_j")}
+    return [PairPointmaps(int(i), int(j), *(arrays[n][k] for n in ("pts_i", "pts_j_in_i", "conf_i", "conf_j")))
+            for k, (i, j) in enumerate(pairs)]
+
+
+# --- stage 2b: global alignment -------------------------------------------------------------------------------------
+
+ALIGN = StageCache(stage="registration", version="1", parts=lambda p: [p["matches"].key, p["config"].alignment])
+REGISTRATION_ARRAYS = ("c2w", "K", "depth", "conf", "points", "colours")
+
+
+@task(name="align", cache_policy=ALIGN, **PERSIST)
+def align(ws: Workspace, image: StageRef, matches: StageRef, clips: list[StageRef], config: LiftConfig) -> StageRef:
+    """Shared focal, chained poses and global alignment; store c2w [V, 4, 4] float64 (OpenCV, view 0 = identity),
+    K [3, 3] for the pointmap size, coarse depth and conf [V, h, w] float32, points [M, 3] float32, colours [M, 3]."""
+    key = ALIGN.key(locals())
+    registration = register(all_views(ws, image, clips, config), read_pairs(ws, matches), config.alignment)
+    store, group = ws.store(), ws.group(image.image, "registration", key)
+    for name in REGISTRATION_ARRAYS:
+        store.write_array(group, name, getattr(registration, name))
+    h, w = registration.depth.shape[1:]
+    log = json.loads(json.dumps(registration.log, default=float))
+    store.mark_complete(group, pointmap_size=[w, h], log=log, convention="OpenCV c2w, float64; K for pointmap_size")
+    facts = {"pointmap_size": [w, h], "points": int(len(registration.points)), "focal_px": float(registration.K[0, 0])}
+    return StageRef(stage="registration", key=key, image=image.image, group=group, facts=facts)
+
+
+def pointmap_size(registration: StageRef) -> tuple[int, int]:
+    """(width, height) of the registration's pointmaps, which its K is for."""
+    w, h = registration.facts["pointmap_size"]
+    return int(w), int(h)
+
+
+def read_registration(ws: Workspace, ref: StageRef) -> dict[str, np.ndarray]:
+    store = ws.store()
+    return {name: _read(store, ref, name) for name in REGISTRATION_ARRAYS}
+
+
+# --- stage 3b: depth calibration ----------------------------------------------------------------------------------
+
+CALIBRATE = StageCache(stage="depth", version="1",
+                       parts=lambda p: [p["mono"].key, p["registration"].key, p["config"].depth])
+
+
+@task(name="calibrate-depth", cache_policy=CALIBRATE, **PERSIST)
+def calibrate_depth(ws: Workspace, image: StageRef, mono: StageRef, registration: StageRef,
+                    config: LiftConfig) -> StageRef:
+    """Calibrate every view's monocular map to its coarse depth; store `depth` [V, H, W] float32 z-depth
+    (0 = invalid) in the registration's units."""
+    key = CALIBRATE.key(locals())
+    store = ws.store()
+    maps, attrs = store.read_array(f"{mono.group}/mono")
+    reg = read_registration(ws, registration)
+    depth, fits = pipeline.calibrate_views(maps, attrs["kind"], reg["depth"], reg["conf"], config.depth)
+    group = ws.group(image.image, "depth", key)
+    store.write_array(group, "depth", depth, chunks=(1,) + depth.shape[1:], attrs={"kind": "depth", "units": "scene"})
+    scales = [f["scale"] for f in fits]
+    facts = {"space": fits[0]["space"], "median_scale": float(np.median(scales)), "views": len(fits)}
+    store.mark_complete(group, fits=json.loads(json.dumps(fits, default=float)), **facts)
+    return StageRef(stage="depth", key=key, image=image.image, group=group, facts=facts)
+
+
+# --- stage 4: training ------------------------------------------------------------------------------------------------
+
+TRAIN = StageCache(stage="gaussians", version="1",
+                   parts=lambda p: [p["registration"].key, p["calibrated"].key, p["config"].trajectory,
+                                    p["config"].training])
+
+
+@task(name="train", cache_policy=TRAIN, tags=["gpu"], **PERSIST)
+def train(ws: Workspace, image: StageRef, clips: list[StageRef], registration: StageRef, calibrated: StageRef,
+          config: LiftConfig) -> StageRef:
+    """Distortion-aware training from the registered points; store the canonical Gaussians (means [N, 3], quats
+    [N, 4] wxyz, log_scales [N, 3], opacity_logits [N], sh [N, 16, 3]) and the training log. A killed run resumes
+    from `<workspace>/checkpoints/<key>.pt`."""
+    from lift_core.evaluation.metrics import LPIPS
+
+    key = TRAIN.key(locals())
+    logger = get_run_logger()
+    store = ws.store()
+    reg = read_registration(ws, registration)
+    depth = _read(store, calibrated, "depth")
+    data = pipeline.training_data(all_views(ws, image, clips, config), reg["c2w"], reg["K"],
+                                  pointmap_size(registration), depth, plan_trajectory(config.trajectory),
+                                  config.training)
+    lpips = None
+    if config.training.w_lpips > 0:
+        if LPIPS.available("alex"):
+            lpips = LPIPS("alex")
+        else:
+            logger.warning("training.w_lpips > 0 but the LPIPS weights are not installed: training without LPIPS")
+    checkpoint = ws.checkpoints / f"{key}.pt"
+    gaussians, log = pipeline.train_gaussians(reg["points"], reg["colours"], data, config.training, checkpoint,
+                                              ProgressBar("training", logger), lpips)
+    group = ws.group(image.image, "gaussians", key)
+    for name in PARAMS:
+        store.write_array(group, name, getattr(gaussians, name).numpy())
+    facts = {"gaussians": len(gaussians), "iterations": int(log["loss"][-1]["step"]) if log["loss"] else 0,
+             "resumed_from": log["resumed_from"], "lpips_loss": lpips is not None,
+             "train_views": len(data.views), "held_out_views": len(data.eval_views)}
+    store.mark_complete(group, sh_degree=gaussians.sh_degree, log=json.loads(json.dumps(log, default=float)), **facts)
+    checkpoint.unlink(missing_ok=True)
+    return StageRef(stage="gaussians", key=key, image=image.image, group=group, facts=facts)
+
+
+def read_gaussians(ws: Workspace, ref: StageRef) -> tuple[Gaussians, dict]:
+    """Return (canonical Gaussians, the group's attributes: sh_degree, training log, facts)."""
+    import torch
+
+    store = ws.store()
+    tensors = [torch.from_numpy(_read(store, ref, name)) for name in PARAMS]
+    attrs = store.group_attrs(ref.group)
+    return Gaussians(*tensors, sh_degree=int(attrs["sh_degree"])), attrs

@@ -1,0 +1,164 @@
+"""The `lift` flow on the bundled photo with the `tiny` config: outputs, caching by content (task states asserted),
+recomputation of lost data, failures that keep earlier stages, a SIGKILL during training, two images at once."""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pytest
+from plyfile import PlyData
+
+from flows.lift import LiftOptions, lift
+from lift_core import pipeline
+from tasks.workspace import Workspace
+
+pytestmark = pytest.mark.slow
+REPO = Path(__file__).resolve().parent.parent
+
+
+def run_lift(image, ws, out, *overrides, config="tiny"):
+    state = lift(str(image), LiftOptions(config=config, set=list(overrides), workspace=str(ws), out=str(out)),
+                 return_state=True)
+    return state
+
+
+def stage_states(report: dict) -> dict[str, str]:
+    return {row["stage"]: row["state"] for row in report["stages"]}
+
+
+@pytest.fixture(scope="module")
+def first(tmp_path_factory, photo):
+    root = tmp_path_factory.mktemp("lift")
+    ws, out = root / "ws", root / "run"
+    started = time.perf_counter()
+    state = run_lift(photo, ws, out)
+    assert state.is_completed(), state.message
+    return {"ws": ws, "out": out, "report": state.result(), "seconds": time.perf_counter() - started, "root": root}
+
+
+def test_first_run_executes_every_stage_and_writes_the_outputs(first):
+    report, out = first["report"], first["out"]
+    states = stage_states(report)
+    assert len(states) == 4 + 8 and set(states.values()) == {"Completed"}
+    ply = PlyData.read(str(out / "gaussians.ply"))
+    assert len(ply["vertex"].properties) == 62 and ply["vertex"].count == report["counts"]["gaussians"] > 0
+    assert (out / "gaussians.splat").stat().st_size == 32 * report["counts"]["gaussians"]
+    video = cv2.VideoCapture(str(out / "video.mp4"))
+    assert int(video.get(cv2.CAP_PROP_FRAME_COUNT)) == report["settings"]["output"]["video_frames"] == 8
+    transforms = json.loads((out / "transforms.json").read_text())
+    assert len(transforms["frames"]) == report["counts"]["views"] == 13
+    assert (out / "sparse/0/images.txt").is_file() and len(list((out / "frames").glob("*.png"))) == 13
+    assert len(list((out / "depth").glob("*.png"))) == 2
+    md = (out / "report.md").read_text()
+    for backend in ("warp", "prior", "flow"):
+        assert f"| {backend} | **yes: not the paper's model** |" in md
+    assert json.loads((out / "report.json").read_text())["keys"] == report["keys"]
+
+
+def test_rerun_reports_every_stage_cached_and_takes_a_tenth_of_the_time(first, photo):
+    started = time.perf_counter()
+    state = run_lift(photo, first["ws"], first["out"])
+    seconds = time.perf_counter() - started
+    assert set(stage_states(state.result()).values()) == {"Cached"}
+    assert seconds <= first["seconds"] / 10, (seconds, first["seconds"])
+
+
+def test_changing_a_training_setting_reruns_training_and_what_follows_only(first, photo):
+    report = run_lift(photo, first["ws"], first["root"] / "run-b", "training.distortion_iterations=10").result()
+    states = stage_states(report)
+    before = [s for s in states if s.startswith("clip")] + ["input", "depth", "matching", "alignment", "calibration"]
+    assert all(states[s] == "Cached" for s in before), states
+    assert [states[s] for s in ("training", "video", "export")] == ["Completed"] * 3
+    assert report["counts"]["iterations"] == 30
+
+
+def test_lost_or_incomplete_data_is_recomputed(first, photo):
+    ws = Workspace.open(first["ws"])
+    store = ws.store()
+    registration = f"images/{first['report']['image']['digest']}/registration/{first['report']['keys']['registration']}"
+    c2w_before = store.read_array(f"{registration}/c2w")[0]
+    store.write_array(registration, "c2w", np.zeros((13, 4, 4)))        # a rewrite that never finished
+    assert not store.is_complete(registration)
+    shutil.rmtree(first["out"] / "frames")                              # and exported files deleted by hand
+    report = run_lift(photo, first["ws"], first["out"]).result()
+    states = stage_states(report)
+    assert states["alignment"] == "Completed" and states["export"] == "Completed"
+    assert states["calibration"] == "Cached" and states["training"] == "Cached"   # same keys: the same content
+    assert np.allclose(store.read_array(f"{registration}/c2w")[0], c2w_before, atol=1e-6)
+    assert len(list((first["out"] / "frames").glob("*.png"))) == 13
+
+
+def test_a_failed_stage_keeps_the_earlier_stages_for_the_next_run(first, photo, monkeypatch):
+    out = first["root"] / "run-c"
+
+    def broken(*args, **kwargs):
+        raise RuntimeError("simulated training crash")
+
+    monkeypatch.setattr(pipeline, "train_gaussians", broken)
+    state = run_lift(photo, first["ws"], out, "training.seed=7")
+    assert state.is_failed() and not (out / "report.json").exists()
+    monkeypatch.undo()
+    states = stage_states(run_lift(photo, first["ws"], out, "training.seed=7").result())
+    assert states["calibration"] == "Cached" and states["training"] == "Completed"
+
+
+def _cli(*args, env=None):
+    return subprocess.Popen([sys.executable, "-m", "flows.cli", *map(str, args)], cwd=REPO, env=env,
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, start_new_session=True)
+
+
+def test_a_run_killed_during_training_resumes_and_reexecutes_only_the_unfinished_stages(tmp_path, photo):
+    ws, out = tmp_path / "ws", tmp_path / "run"
+    long_training = ["--set", "training.vanilla_iterations=200", "--set", "training.distortion_iterations=0",
+                     "--set", "training.checkpoint_every=5"]
+    proc = _cli("lift", photo, "--config", "tiny", "--workspace", ws, "--out", out, *long_training, "--json")
+    deadline = time.time() + 240
+    while time.time() < deadline and not list((ws / "checkpoints").glob("*.pt")):
+        assert proc.poll() is None, proc.communicate()
+        time.sleep(0.2)
+    time.sleep(2.0)
+    os.killpg(proc.pid, signal.SIGKILL)
+    proc.wait()
+    assert list((ws / "checkpoints").glob("*.pt")) and not (out / "report.json").exists()
+    again = _cli("lift", photo, "--config", "tiny", "--workspace", ws, "--out", out, *long_training, "--json")
+    stdout, stderr = again.communicate(timeout=600)
+    assert again.returncode == 0, stderr[-3000:]
+    summary = json.loads(stdout.strip().splitlines()[-1])
+    before = [s for s in summary["stages"] if s not in ("training", "video", "export")]
+    assert all(summary["stages"][s] == "Cached" for s in before), summary["stages"]
+    assert summary["stages"]["training"] == "Completed"
+    report = json.loads((out / "report.json").read_text())
+    gaussians = report["training"]
+    assert gaussians["resumed_from"] is not None and gaussians["resumed_from"] >= 5
+    assert report["counts"]["iterations"] == 200
+
+
+def test_two_images_lifted_at_once_into_one_workspace_both_complete(tmp_path, photo):
+    second = tmp_path / "mirrored.png"
+    cv2.imwrite(str(second), cv2.flip(cv2.imread(str(photo)), 1))
+    ws = tmp_path / "ws"
+    procs = [_cli("lift", image, "--config", "tiny", "--workspace", ws, "--out", tmp_path / name, "--json")
+             for image, name in ((photo, "a"), (second, "b"))]
+    results = [p.communicate(timeout=600) for p in procs]
+    for p, (stdout, stderr) in zip(procs, results):
+        assert p.returncode == 0, stderr[-3000:]
+    reports = [json.loads((tmp_path / name / "report.json").read_text()) for name in ("a", "b")]
+    assert reports[0]["image"]["digest"] != reports[1]["image"]["digest"]
+    for name, report in zip(("a", "b"), reports):
+        assert set(stage_states(report).values()) == {"Completed"}
+        assert PlyData.read(str(tmp_path / name / "gaussians.ply"))["vertex"].count == report["counts"]["gaussians"]
+    # Each group holds its own image: the mirrored photo's input view is the first one's, mirrored (up to the
+    # one-pixel shift of an odd centre crop).
+    store = Workspace.open(ws).store()
+    inputs = [store.read_array(f"images/{r['image']['digest']}/input/{r['keys']['input']}/image")[0].astype(int)
+              for r in reports]
+    assert np.abs(inputs[0][:, ::-1] - inputs[1]).mean() < 0.2 * np.abs(inputs[0] - inputs[1]).mean()
