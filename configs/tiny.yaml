@@ -13,6 +13,7 @@ matching:
   focal_from_input: true
 alignment:
   iterations: 30
+  voxel_size: 0.04        # a coarse point cloud: few Gaussians, fast iterations
 depth:
   backend: prior
 generation:

@@ -225,23 +225,49 @@ def cmd_bench_raster(args) -> int:
 
 
 def cmd_bench_splat(args) -> int:
-    from lift_core.config import TrainingSettings
-    from lift_core.evaluation.registration import colmap_source
-    from lift_core.evaluation.splat_benchmark import splat_benchmark
+    from lift_core.config import DistortionSettings, TrainingSettings
+    from lift_core.evaluation import splat_benchmark as SB
 
-    if not args.colmap or not Path(args.colmap).is_dir():
-        raise UsageError("--colmap DIR is required (a folder with images/ and sparse/0/); synthetic ablations are not "
-                         "implemented yet")
-    scene = colmap_source(args.colmap, args.size)
-    names = [Path(n).stem for n in sorted(p.name for p in (Path(args.colmap) / "images").iterdir())]
-    test = [names.index(t) for t in args.test.split(",") if t in names]
-    if len(test) != len(args.test.split(",")):
-        raise UsageError(f"--test {args.test}: names not among the scene's images ({', '.join(names)})")
-    settings = TrainingSettings(vanilla_iterations=args.iterations, distortion_iterations=0, use_distortion_field=False,
-                                eval_every=100, sh_degree=0, checkpoint_every=10**9,
-                                densification={"start": 200, "stop": args.iterations, "every": 100,
-                                               "reset_opacity_every": 10**9})
-    _emit(splat_benchmark(scene, test, settings, args.seconds), args.json)
+    if (args.colmap is None) == (args.synthetic is None):
+        raise UsageError("give one scene source: --colmap DIR (real photos) or --synthetic SEED (ablation scene)")
+    if args.colmap:
+        from lift_core.evaluation.registration import colmap_source
+
+        if not Path(args.colmap).is_dir():
+            raise UsageError(f"--colmap {args.colmap}: no such folder; it must hold images/ and sparse/0/")
+        if args.ablation:
+            raise UsageError("--ablation needs --synthetic SEED: the variants are scored against clean ground truth")
+        scene = colmap_source(args.colmap, args.size or 384)
+        names = [Path(n).stem for n in sorted(p.name for p in (Path(args.colmap) / "images").iterdir())]
+        test = [names.index(t) for t in args.test.split(",") if t in names]
+        if len(test) != len(args.test.split(",")):
+            raise UsageError(f"--test {args.test}: names not among the scene's images ({', '.join(names)})")
+        iterations = args.iterations or 100000
+        settings = TrainingSettings(vanilla_iterations=iterations, distortion_iterations=0,
+                                    use_distortion_field=False, eval_every=100, sh_degree=0,
+                                    checkpoint_every=10**9,
+                                    densification={"start": 200, "stop": iterations, "every": 100,
+                                                   "reset_opacity_every": 10**9})
+        _emit(SB.splat_benchmark(scene, test, settings, args.seconds), args.json)
+        return 0
+    variants = list(SB.ABLATION_VARIANTS) if args.ablation else [args.variant]
+    if any(v not in SB.ABLATION_VARIANTS for v in variants):
+        raise UsageError(f"--variant {args.variant}: allowed: {', '.join(SB.ABLATION_VARIANTS)}")
+    half = (args.iterations or 1200) // 2
+    settings = TrainingSettings(vanilla_iterations=half, distortion_iterations=half, sh_degree=0, eval_every=10**9,
+                                checkpoint_every=10**9, input_view_weight=1.0,
+                                densification={"start": 100, "stop": half, "every": 100,
+                                               "reset_opacity_every": 10**9},
+                                field={"spatial_resolution": 32, "multires": [1, 2], "stamp_resolution": 9,
+                                       "features": 16, "hidden": 32})
+    trajectory = validate_settings(TrajectorySettings, args.plan, f"--plan {args.plan}")
+    distortion = validate_settings(DistortionSettings, {"displacement_px": args.distortion}, "--distortion")
+    scene = SB.ablation_scene(args.synthetic, trajectory, args.size or 96, distortion)
+    rows = SB.synthetic_ablation(scene, settings, variants)
+    for row in rows:
+        row["distortion_px"] = args.distortion
+        print(json.dumps(row), file=sys.stderr)
+    _emit({"rows": rows} if args.ablation else rows[0], args.json)
     return 0
 
 
@@ -480,12 +506,21 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--json", action="store_true")
     p.set_defaults(func=cmd_bench_raster)
 
-    p = bench.add_parser("splat", help="train vanilla 3DGS on a COLMAP scene with true cameras, score held-out views")
-    p.add_argument("--colmap", metavar="DIR", help="a scene folder with images/ and sparse/0/")
-    p.add_argument("--test", default="0002,0005,0008", help="held-out image names (without extension)")
-    p.add_argument("--size", type=int, default=384, help="longest image side")
-    p.add_argument("--iterations", type=int, default=100000, help="iteration cap")
-    p.add_argument("--seconds", type=float, default=600.0, help="time budget (the run stops when it is spent)")
+    p = bench.add_parser("splat", help="train 3DGS on a scene and score held-out views (real photos, or the "
+                         "paper's ablation on synthetic ground truth)")
+    p.add_argument("--colmap", metavar="DIR", help="real photos: a folder with images/ and sparse/0/ (true cameras)")
+    p.add_argument("--test", default="0002,0005,0008", help="--colmap: held-out image names (without extension)")
+    p.add_argument("--synthetic", type=int, metavar="SEED", help="synthetic scene SEED, frames distorted as an LVDM")
+    p.add_argument("--distortion", type=float, default=3.0, help="--synthetic: displacement in pixels at stamp "
+                   "distance 1")
+    p.add_argument("--plan", default="small", help="--synthetic: trajectory preset of the views")
+    p.add_argument("--variant", default="distortion-aware", help="--synthetic: clean, vanilla, distortion-aware, "
+                   "no-l-distort, one-axis-stamp, no-depth")
+    p.add_argument("--ablation", action="store_true", help="--synthetic: run every variant, print {\"rows\": [...]}")
+    p.add_argument("--size", type=int, help="longest image side (colmap default 384, synthetic 96)")
+    p.add_argument("--iterations", type=int, help="iterations (colmap: cap, default unbounded; synthetic: 1200, "
+                   "half vanilla, half with the field)")
+    p.add_argument("--seconds", type=float, default=600.0, help="--colmap: time budget")
     p.add_argument("--json", action="store_true")
     p.set_defaults(func=cmd_bench_splat)
 

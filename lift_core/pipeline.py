@@ -151,10 +151,23 @@ def match_views(views: np.ndarray, plan: Plan, settings: MatchingSettings, K: np
 def calibrate_views(mono: np.ndarray, kind: str, coarse_depth: np.ndarray, conf: np.ndarray,
                     settings: DepthSettings) -> tuple[np.ndarray, list[dict]]:
     """Return (calibrated z-depth [V, H, W] float32, 0 = invalid; per-view fit info) of relative maps `mono`
-    [V, H, W] against the registration's coarse depth [V, h, w] and confidences."""
+    [V, H, W] against the registration's coarse depth [V, h, w] and confidences.
+
+    A view whose map cannot be calibrated (it runs opposite to the coarse depth, as a weak prior can) takes its
+    confident coarse depth, upsampled, instead; its fit info says `"fallback": "coarse depth"` and why."""
+    import cv2
+
+    from lift_core.depth import CalibrationError
+
+    V, H, W = mono.shape
     out, fits = [], []
-    for v in range(len(mono)):
-        depth, fit = calibrate(mono[v], kind, coarse_depth[v], conf[v], settings.calibration, settings.min_conf)
+    for v in range(V):
+        try:
+            depth, fit = calibrate(mono[v], kind, coarse_depth[v], conf[v], settings.calibration, settings.min_conf)
+        except CalibrationError as exc:
+            coarse = np.where(conf[v] > settings.min_conf, coarse_depth[v], 0.0).astype(np.float32)
+            depth = cv2.resize(coarse, (W, H), interpolation=cv2.INTER_NEAREST)
+            fit = {"fallback": "coarse depth", "reason": str(exc)}
         out.append(depth)
         fits.append({"view": v, **fit})
     return np.stack(out), fits

@@ -61,6 +61,10 @@ def to_markdown(report: dict) -> str:
         lines.append(f"| {name} | {row['backend']} | {stand_in} | {row.get('paper', '')} |")
     lines += ["", "## Stages", "", "| stage | state | seconds |", "|---|---|---|"]
     lines += [f"| {s['stage']} | {s['state']} | {s['seconds']:.2f} |" for s in report["stages"]]
+    cal = report["calibration"]
+    lines += ["", "## Depth calibration", "", f"{cal['views'] - cal['coarse_fallbacks']} of {cal['views']} views "
+              f"calibrated in {cal['space']} space (median scale {cal['median_scale']}); {cal['coarse_fallbacks']} "
+              "fell back to their coarse depth (their monocular map ran opposite to it)."]
     lines += ["", "## Counts", ""] + [f"- {k}: {v}" for k, v in report["counts"].items() if v is not None]
     log = report["training"]
     if log.get("loss"):

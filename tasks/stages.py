@@ -215,8 +215,10 @@ def calibrate_depth(ws: Workspace, image: StageRef, mono: StageRef, registration
     depth, fits = pipeline.calibrate_views(maps, attrs["kind"], reg["depth"], reg["conf"], config.depth)
     group = ws.group(image.image, "depth", key)
     store.write_array(group, "depth", depth, chunks=(1,) + depth.shape[1:], attrs={"kind": "depth", "units": "scene"})
-    scales = [f["scale"] for f in fits]
-    facts = {"space": fits[0]["space"], "median_scale": float(np.median(scales)), "views": len(fits)}
+    fitted = [f for f in fits if "scale" in f]
+    facts = {"space": fitted[0]["space"] if fitted else None, "views": len(fits),
+             "median_scale": float(np.median([f["scale"] for f in fitted])) if fitted else None,
+             "coarse_fallbacks": len(fits) - len(fitted)}
     store.mark_complete(group, fits=json.loads(json.dumps(fits, default=float)), **facts)
     return StageRef(stage="depth", key=key, image=image.image, group=group, facts=facts)
 

@@ -142,3 +142,16 @@ def test_oracle_depth_returns_truth_as_depth_and_checks_the_size():
     assert out.kind == "depth" and np.array_equal(out.map, truth)
     with pytest.raises(ValueError, match="oracle depth is"):
         OracleDepth(truth).estimate(np.zeros((4, 4, 3), np.uint8))
+
+
+def test_a_view_that_cannot_be_calibrated_falls_back_to_its_coarse_depth():
+    from lift_core.config import DepthSettings
+    from lift_core.pipeline import calibrate_views
+
+    depth = np.linspace(1.0, 6.0, 400, dtype=np.float32).reshape(20, 20)
+    mono = np.stack([3.0 / depth + 0.4, depth * 2.0])          # view 1 runs opposite to the coarse depth
+    out, fits = calibrate_views(mono, "disparity", np.stack([depth, depth]), np.ones((2, 20, 20), np.float32),
+                                DepthSettings())
+    assert np.abs(out[0] - depth).max() < 1e-4 and "scale" in fits[0]
+    assert fits[1]["fallback"] == "coarse depth" and "not positive" in fits[1]["reason"]
+    assert np.array_equal(out[1], depth)

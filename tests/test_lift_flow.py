@@ -118,14 +118,13 @@ def _cli(*args, env=None):
 
 def test_a_run_killed_during_training_resumes_and_reexecutes_only_the_unfinished_stages(tmp_path, photo):
     ws, out = tmp_path / "ws", tmp_path / "run"
-    long_training = ["--set", "training.vanilla_iterations=200", "--set", "training.distortion_iterations=0",
+    long_training = ["--set", "training.vanilla_iterations=60", "--set", "training.distortion_iterations=0",
                      "--set", "training.checkpoint_every=5"]
     proc = _cli("lift", photo, "--config", "tiny", "--workspace", ws, "--out", out, *long_training, "--json")
     deadline = time.time() + 240
     while time.time() < deadline and not list((ws / "checkpoints").glob("*.pt")):
         assert proc.poll() is None, proc.communicate()
         time.sleep(0.2)
-    time.sleep(2.0)
     os.killpg(proc.pid, signal.SIGKILL)
     proc.wait()
     assert list((ws / "checkpoints").glob("*.pt")) and not (out / "report.json").exists()
@@ -139,7 +138,7 @@ def test_a_run_killed_during_training_resumes_and_reexecutes_only_the_unfinished
     report = json.loads((out / "report.json").read_text())
     gaussians = report["training"]
     assert gaussians["resumed_from"] is not None and gaussians["resumed_from"] >= 5
-    assert report["counts"]["iterations"] == 200
+    assert report["counts"]["iterations"] == 60
 
 
 def test_two_images_lifted_at_once_into_one_workspace_both_complete(tmp_path, photo):

@@ -1,18 +1,28 @@
-"""Splatting benchmark on real photographs: train on a COLMAP scene's views with their true cameras, score held-out
-views. Initial points are triangulated by the flow matcher on consecutive training views with the true cameras (each
-pair's unit baseline scaled to the true one)."""
+"""Splatting benchmarks.
+
+- Real photographs: train on a COLMAP scene's views with their true cameras, score held-out views. Initial points are
+  triangulated by the flow matcher on consecutive training views with the true cameras (each pair's unit baseline
+  scaled to the true one).
+- The paper's ablation on synthetic ground truth (`synthetic_ablation`): a synthetic scene's views along a plan, the
+  training frames corrupted by the oracle's LVDM-like displacement (growing with the stamp distance, zero at the input
+  view), every `holdout`-th view held out and scored CLEAN, so a model that learns the distortions into its canonical
+  Gaussians loses PSNR. All variants share the initial points (the true depth of the clean views, voxel-merged), the
+  depth supervision (the true z-depth of each training pose) and the iteration budget.
+"""
 
 from __future__ import annotations
 
 import time
+from dataclasses import dataclass
 
+import cv2
 import numpy as np
 import torch
 
 from lift_core.alignment import merge_point_cloud
 from lift_core.cameras import scale_intrinsics
-from lift_core.config import TrainingSettings
-from lift_core.evaluation.metrics import LPIPS
+from lift_core.config import DistortionSettings, RenderSettings, SceneSettings, TrainingSettings, TrajectorySettings
+from lift_core.evaluation.metrics import LPIPS, psnr, ssim
 from lift_core.evaluation.registration import GroundTruthScene
 from lift_core.matching.flow import FlowMatcher
 from lift_core.splatting.gaussians import from_points
@@ -70,3 +80,92 @@ def splat_benchmark(scene: GroundTruthScene, test: list[int], settings: Training
             "seconds": round(time.perf_counter() - start, 1), "gaussians": len(result), "initial_points": len(points),
             "curve": [{"step": e["step"], "seconds": e["seconds"], "psnr": round(e.get("psnr", float("nan")), 3)}
                       for e in log["eval"]]}
+
+
+# --- the paper's ablation on synthetic data ------------------------------------------------------------------------
+
+ABLATION_VARIANTS: dict[str, dict] = {
+    "clean": {"use_distortion_field": False},          # trained on undistorted frames: the upper bound
+    "vanilla": {"use_distortion_field": False},
+    "distortion-aware": {},
+    "no-l-distort": {"use_l_distort": False},
+    "one-axis-stamp": {"one_axis_stamp": True},
+    "no-depth": {"use_depth": False},
+}
+
+
+@dataclass
+class AblationScene:
+    clean: list[TrainView]          # training poses, undistorted
+    distorted: list[TrainView]      # the same poses, corrupted as an LVDM would
+    test: list[TrainView]           # held-out poses, undistorted
+    points: np.ndarray
+    colours: np.ndarray
+    extent: float
+
+
+def ablation_scene(seed: int, trajectory: TrajectorySettings, size: int, distortion: DistortionSettings,
+                   holdout: int = 5) -> AblationScene:
+    """Render synthetic scene `seed` along the plan at size x size; see the module docstring."""
+    from lift_core.generation.oracle import distort
+    from lift_core.synthetic import default_intrinsics, make_scene, render
+    from lift_core.trajectory import plan_trajectory
+
+    plan = plan_trajectory(trajectory)
+    settings = RenderSettings(width=size, height=size, supersample=2)
+    scene = make_scene(SceneSettings(seed=seed))
+    K = default_intrinsics(settings)
+    Kt = torch.from_numpy(K).float()
+    clean, distorted, test, depth, c2w_train, images = [], [], [], [], [], []
+    for v in range(plan.num_views):
+        view = render(scene, plan.c2w[v], K, settings)
+        c2w = torch.from_numpy(plan.c2w[v]).float()
+        stamp = torch.from_numpy(plan.stamps[v]).float()
+        true_depth = torch.from_numpy(view.depth).float()
+        as_view = lambda rgb: TrainView(torch.from_numpy(rgb).float() / 255.0, c2w, Kt, stamp, true_depth, v == 0)  # noqa: E731
+        if v > 0 and v % holdout == 0:
+            test.append(as_view(view.rgb))
+            continue
+        clean.append(as_view(view.rgb))
+        distorted.append(as_view(distort(view.rgb, plan.stamps[v], distortion, seed=v)))
+        depth.append(cv2.resize(view.depth, (size // 2, size // 2), interpolation=cv2.INTER_NEAREST))
+        c2w_train.append(plan.c2w[v])
+        images.append(view.rgb)
+    depth = np.stack(depth)
+    K_half = scale_intrinsics(K, (size, size), (size // 2, size // 2))
+    median = float(np.median(depth[depth > 0]))
+    points, colours = merge_point_cloud(np.stack(images), np.stack(c2w_train), K_half, depth,
+                                        np.ones_like(depth), 0.5, 0.03 * median)
+    centres = plan.c2w[:, :3, 3]
+    extent = max(float(1.1 * np.linalg.norm(centres - centres.mean(0), axis=1).max()), 0.1 * median)
+    return AblationScene(clean, distorted, test, points, colours, extent)
+
+
+def _score(gaussians, views: list[TrainView], background: torch.Tensor, lpips) -> dict:
+    with torch.no_grad():
+        outs = [render_view(gaussians, v, background).rgb.clamp(0, 1) for v in views]
+        row = {"psnr": float(np.mean([psnr(o, v.image) for o, v in zip(outs, views)])),
+               "ssim": float(np.mean([float(ssim(o, v.image)) for o, v in zip(outs, views)])), "lpips": None}
+        if lpips is not None:
+            row["lpips"] = float(np.mean([float(lpips(o, v.image)) for o, v in zip(outs, views)]))
+    return row
+
+
+def synthetic_ablation(scene: AblationScene, settings: TrainingSettings, variants: list[str]) -> list[dict]:
+    """Train each variant (names of ABLATION_VARIANTS) with the same budget; return one benchmark row each."""
+    metric = LPIPS("alex") if LPIPS.available("alex") else None
+    total = settings.vanilla_iterations + settings.distortion_iterations
+    rows = []
+    for name in variants:
+        update = dict(ABLATION_VARIANTS[name])
+        if update.get("use_distortion_field") is False:
+            update.update(vanilla_iterations=total, distortion_iterations=0)
+        variant = settings.model_copy(update=update)
+        start = time.perf_counter()
+        trainer = Trainer(from_points(scene.points, scene.colours), scene.clean if name == "clean" else scene.distorted,
+                          variant, scene.extent)
+        result, _ = trainer.train()
+        rows.append({"variant": name, "train_views": len(scene.clean), "test_views": len(scene.test),
+                     "iterations": trainer.step, **_score(result, scene.test, trainer.background, metric),
+                     "seconds": round(time.perf_counter() - start, 1), "gaussians": len(result)})
+    return rows
