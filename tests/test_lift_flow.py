@@ -145,7 +145,9 @@ def test_two_images_lifted_at_once_into_one_workspace_both_complete(tmp_path, ph
     second = tmp_path / "mirrored.png"
     cv2.imwrite(str(second), cv2.flip(cv2.imread(str(photo)), 1))
     ws = tmp_path / "ws"
-    procs = [_cli("lift", image, "--config", "tiny", "--workspace", ws, "--out", tmp_path / name, "--json")
+    one_core_each = {**os.environ, "OMP_NUM_THREADS": "1"}      # two processes on two cores: no oversubscription
+    procs = [_cli("lift", image, "--config", "tiny", "--workspace", ws, "--out", tmp_path / name, "--json",
+                  env=one_core_each)
              for image, name in ((photo, "a"), (second, "b"))]
     results = [p.communicate(timeout=600) for p in procs]
     for p, (stdout, stderr) in zip(procs, results):
