@@ -255,13 +255,15 @@ def cmd_bench_splat(args) -> int:
         raise UsageError(f"--variant {args.variant}: allowed: {', '.join(SB.ABLATION_VARIANTS)}")
     half = (args.iterations or 1200) // 2
     settings = TrainingSettings(vanilla_iterations=half, distortion_iterations=half, sh_degree=0, eval_every=10**9,
+                                w_distort=args.w_distort,
                                 checkpoint_every=10**9, input_view_weight=1.0,
                                 densification={"start": 100, "stop": half, "every": 100,
                                                "reset_opacity_every": 10**9},
                                 field={"spatial_resolution": 32, "multires": [1, 2], "stamp_resolution": 9,
                                        "features": 16, "hidden": 32})
     trajectory = validate_settings(TrajectorySettings, args.plan, f"--plan {args.plan}")
-    distortion = validate_settings(DistortionSettings, {"displacement_px": args.distortion}, "--distortion")
+    distortion = validate_settings(DistortionSettings, {"displacement_px": args.distortion, "coherence": "stamp"},
+                                   "--distortion")
     scene = SB.ablation_scene(args.synthetic, trajectory, args.size or 96, distortion)
     rows = SB.synthetic_ablation(scene, settings, variants)
     for row in rows:
@@ -516,6 +518,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--plan", default="small", help="--synthetic: trajectory preset of the views")
     p.add_argument("--variant", default="distortion-aware", help="--synthetic: clean, vanilla, distortion-aware, "
                    "no-l-distort, one-axis-stamp, no-depth")
+    p.add_argument("--w-distort", type=float, default=0.01, help="--synthetic: L_distort weight (the paper's 0.01)")
     p.add_argument("--ablation", action="store_true", help="--synthetic: run every variant, print {\"rows\": [...]}")
     p.add_argument("--size", type=int, help="longest image side (colmap default 384, synthetic 96)")
     p.add_argument("--iterations", type=int, help="iterations (colmap: cap, default unbounded; synthetic: 1200, "

@@ -76,6 +76,21 @@ def test_distortion_is_zero_at_the_input_stamp_and_grows_with_distance():
     assert np.array_equal(distort(img, np.array([1.0, 0.0]), s, seed=1), distort(img, np.array([1.0, 0.0]), s, seed=1))
 
 
+def test_stamp_coherent_distortion_makes_neighbouring_frames_distort_alike():
+    img = render(make_scene(SceneSettings(seed=1)), np.eye(4), default_intrinsics(RS), RS).rgb.astype(float)
+    coherent = DistortionSettings(displacement_px=4.0, coherence="stamp")
+    independent = DistortionSettings(displacement_px=4.0)
+    a, b = np.array([1.0, 0.0]), np.array([0.9, 0.0])
+
+    def gap(settings):   # neighbouring frames get different per-frame seeds, as the oracle gives them
+        return np.abs(distort(img.astype(np.uint8), a, settings, seed=1).astype(float)
+                      - distort(img.astype(np.uint8), b, settings, seed=2)).mean()
+
+    assert np.array_equal(distort(img.astype(np.uint8), np.zeros(2), coherent, seed=1), img.astype(np.uint8))
+    assert gap(coherent) < 0.5 * gap(independent)
+    assert np.abs(distort(img.astype(np.uint8), a, coherent, seed=1) - img).mean() > 1.0
+
+
 def test_articulated_runner_with_oracle_chains_anchors_and_renders_truth():
     scene = make_scene(SceneSettings(seed=5))
     plan = plan_trajectory(TrajectorySettings.model_validate({"preset": "official", "frames_per_clip": 3}))
