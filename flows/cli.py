@@ -265,10 +265,11 @@ def cmd_bench_splat(args) -> int:
     distortion = validate_settings(DistortionSettings, {"displacement_px": args.distortion, "coherence": "stamp"},
                                    "--distortion")
     scene = SB.ablation_scene(args.synthetic, trajectory, args.size or 96, distortion)
-    rows = SB.synthetic_ablation(scene, settings, variants)
-    for row in rows:
+    def log_row(row):
         row["distortion_px"] = args.distortion
-        print(json.dumps(row), file=sys.stderr)
+        print(json.dumps(row), file=sys.stderr, flush=True)
+
+    rows = SB.synthetic_ablation(scene, settings, variants, on_row=log_row)
     _emit({"rows": rows} if args.ablation else rows[0], args.json)
     return 0
 

@@ -80,3 +80,40 @@ def test_bench_raster_prints_the_agreed_keys(capsys):
     row = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
     assert {"n", "size", "backend", "seconds", "fwd_seconds", "bwd_seconds"} <= set(row)
     assert row["n"] == 200 and row["backend"] == "torch" and row["seconds"] > 0
+
+
+def test_gsplat_adapter_maps_gsplat_outputs_onto_the_shared_convention(monkeypatch):
+    """No GPU here: a stand-in `gsplat` returns the dense reference in gsplat's layout (premultiplied RGB + ED,
+    [C, H, W, 1] alphas, per-axis radii); the adapter must give back the dense reference's own output."""
+    import sys
+    import types
+
+    from lift_core.splatting.rasterize import project, rasterize_dense
+
+    def fake_rasterization(means, quats, scales, opacities, colors, viewmats, Ks, width, height, **kwargs):
+        assert viewmats.shape == (1, 4, 4) and Ks.shape == (1, 3, 3) and kwargs["render_mode"] == "RGB+ED"
+        out = rasterize_dense(means, quats, scales, opacities, colors, viewmats[0], Ks[0], width, height,
+                              torch.zeros(3, dtype=means.dtype))
+        proj = project(means, quats, scales, opacities, viewmats[0], Ks[0], width, height)
+        render = torch.cat([out.rgb, out.depth[..., None]], -1)[None]
+        meta = {"means2d": proj.means2d[None], "conics": proj.conics[None], "depths": proj.depths[None],
+                "radii": torch.stack([proj.radii, proj.radii // 2], -1)[None]}
+        return render, out.alpha[None, ..., None], meta
+
+    monkeypatch.setitem(sys.modules, "gsplat", types.SimpleNamespace(rasterization=fake_rasterization))
+    params, viewmat, K = random_scene(40, 24)
+    background = torch.tensor([0.2, 0.5, 1.0], dtype=torch.float64)
+    via_adapter = rasterize(*params, viewmat, K, 24, 24, background, backend="gsplat")
+    reference = rasterize(*params, viewmat, K, 24, 24, background, backend="dense")
+    for name in ("rgb", "alpha", "depth"):
+        assert torch.allclose(getattr(via_adapter, name), getattr(reference, name), atol=1e-12), name
+    assert torch.equal(via_adapter.info.radii, reference.info.radii)
+
+
+def test_gsplat_backend_without_gsplat_says_how_to_install_it(monkeypatch):
+    import sys
+
+    monkeypatch.setitem(sys.modules, "gsplat", None)
+    params, viewmat, K = random_scene(5, 16)
+    with pytest.raises(RuntimeError, match=r"\.\[cuda\]"):
+        rasterize(*params, viewmat, K, 16, 16, backend="gsplat")

@@ -1,5 +1,7 @@
 """Trainer: it fits a synthetic view, resumes from its checkpoint, guards against NaN, and returns canonical Gaussians."""
 
+import json
+
 import numpy as np
 import torch
 
@@ -38,6 +40,16 @@ def test_training_reduces_the_error_and_returns_canonical_gaussians(tmp_path):
     assert log["nan_skips"] == 0 and [g["count"] for g in log["gaussians"]][-1] == len(result)
 
 
+def test_one_axis_stamp_ablation_orders_the_views_along_t_i_and_trains():
+    gaussians, view = tiny_problem()
+    views = [view, TrainView(view.image, view.c2w, view.K, torch.tensor([0.5, 0.5])),
+             TrainView(view.image, view.c2w, view.K, torch.tensor([-0.5, 0.2]))]
+    trainer = Trainer(gaussians, views, SETTINGS.model_copy(update={"one_axis_stamp": True}), scene_extent=4.0)
+    assert [trainer._stamp(v).tolist() for v in views] == [[-1.0, 0.0], [0.0, 0.0], [1.0, 0.0]]
+    trainer.train()
+    assert trainer.step == 50
+
+
 def test_a_killed_run_resumes_from_its_checkpoint(tmp_path):
     gaussians, view = tiny_problem()
     ckpt = tmp_path / "train.pt"
@@ -60,3 +72,18 @@ def test_nan_loss_is_skipped_not_applied():
     before = trainer.g.means.detach().clone()
     trainer.train()
     assert trainer.log["nan_skips"] == 3 and torch.equal(trainer.g.means.detach(), before)
+
+
+def test_synthetic_ablation_scores_clean_held_out_views_and_distortion_costs_psnr(capsys):
+    from flows.cli import main
+
+    args = ["bench", "splat", "--synthetic", "0", "--plan", "tiny", "--size", "48", "--iterations", "60",
+            "--distortion", "6", "--json"]
+    assert main([*args, "--variant", "clean"]) == 0
+    clean = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+    assert main([*args, "--variant", "vanilla"]) == 0
+    vanilla = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+    assert set(clean) >= {"variant", "train_views", "test_views", "iterations", "psnr", "ssim", "lpips", "seconds",
+                          "gaussians"}
+    assert (clean["train_views"], clean["test_views"], clean["iterations"]) == (11, 2, 60)
+    assert clean["psnr"] > vanilla["psnr"] + 0.5     # the same budget on distorted frames scores worse on clean views

@@ -1,7 +1,10 @@
-"""COLMAP text models: read and write cameras.txt / images.txt / points3D.txt, with cameras in the internal convention."""
+"""COLMAP models: read text (cameras.txt / images.txt) and binary (cameras.bin / images.bin) models, write text
+models, with cameras in the internal convention. Files newer COLMAP versions add beside them (rigs, frames) are
+ignored; `read_colmap` takes whichever of the two formats the folder holds."""
 
 from __future__ import annotations
 
+import struct
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -14,6 +17,12 @@ CAMERA_MODEL_PARAMS = {
     "SIMPLE_PINHOLE": 3, "PINHOLE": 4, "SIMPLE_RADIAL": 4, "RADIAL": 5, "OPENCV": 8, "OPENCV_FISHEYE": 8,
     "FULL_OPENCV": 12, "FOV": 5, "SIMPLE_RADIAL_FISHEYE": 4, "RADIAL_FISHEYE": 5, "THIN_PRISM_FISHEYE": 12,
 }
+
+# The model ids of cameras.bin, in COLMAP's order (colmap/src/colmap/sensor/models.h).
+CAMERA_MODEL_IDS = ("SIMPLE_PINHOLE", "PINHOLE", "SIMPLE_RADIAL", "RADIAL", "OPENCV", "OPENCV_FISHEYE", "FULL_OPENCV",
+                    "FOV", "SIMPLE_RADIAL_FISHEYE", "RADIAL_FISHEYE", "THIN_PRISM_FISHEYE",
+                    "RAD_TAN_THIN_PRISM_FISHEYE")
+CAMERA_MODEL_PARAMS["RAD_TAN_THIN_PRISM_FISHEYE"] = 16
 
 
 class ColmapError(ValueError):
@@ -100,6 +109,68 @@ def read_colmap_text(model_dir: str | Path) -> ColmapModel:
         images.append(ColmapImage(image_id, colmap_to_c2w(q, t), camera_id, name))
         i += 2
     return ColmapModel(cameras, sorted(images, key=lambda im: im.name))
+
+
+def _reader(path: Path):
+    if not path.is_file():
+        raise ColmapError(f"{path}: file not found; a COLMAP binary model needs cameras.bin and images.bin")
+    data = path.read_bytes()
+    offset = 0
+
+    def take(fmt: str):
+        nonlocal offset
+        size = struct.calcsize(fmt)
+        if offset + size > len(data):
+            raise ColmapError(f"{path}: ends early at byte {offset} (truncated or not a COLMAP binary model)")
+        values = struct.unpack_from(fmt, data, offset)
+        offset += size
+        return values
+
+    def take_name() -> str:
+        nonlocal offset
+        end = data.find(b"\0", offset)
+        if end < 0:
+            raise ColmapError(f"{path}: an image name is not terminated (truncated file)")
+        name = data[offset:end].decode("utf-8")
+        offset = end + 1
+        return name
+
+    return take, take_name
+
+
+def read_colmap_binary(model_dir: str | Path) -> ColmapModel:
+    """Read a COLMAP binary model folder (cameras.bin, images.bin); same result as `read_colmap_text`."""
+    model_dir = Path(model_dir)
+    take, _ = _reader(model_dir / "cameras.bin")
+    cameras: dict[int, ColmapCamera] = {}
+    for _ in range(take("<Q")[0]):
+        cam_id, model_id, width, height = take("<iiQQ")
+        if not 0 <= model_id < len(CAMERA_MODEL_IDS):
+            raise ColmapError(f"{model_dir / 'cameras.bin'}: camera {cam_id} has unknown model id {model_id}")
+        model = CAMERA_MODEL_IDS[model_id]
+        params = take(f"<{CAMERA_MODEL_PARAMS[model]}d")
+        cameras[cam_id] = ColmapCamera(cam_id, model, int(width), int(height), tuple(params))
+    take, take_name = _reader(model_dir / "images.bin")
+    images: list[ColmapImage] = []
+    for _ in range(take("<Q")[0]):
+        image_id, *pose, camera_id = take("<i7di")
+        name = take_name()
+        take(f"<{3 * take('<Q')[0]}d")      # 2-D points: x, y as doubles and the point id as int64 (same size)
+        if camera_id not in cameras:
+            raise ColmapError(f"{model_dir / 'images.bin'}: image {name!r} names camera {camera_id}, which "
+                              "cameras.bin lacks")
+        images.append(ColmapImage(image_id, colmap_to_c2w(np.array(pose[:4]), np.array(pose[4:])), camera_id, name))
+    return ColmapModel(cameras, sorted(images, key=lambda im: im.name))
+
+
+def read_colmap(model_dir: str | Path) -> ColmapModel:
+    """Read the COLMAP model in `model_dir`, text (cameras.txt) or binary (cameras.bin)."""
+    model_dir = Path(model_dir)
+    if (model_dir / "cameras.txt").is_file():
+        return read_colmap_text(model_dir)
+    if (model_dir / "cameras.bin").is_file():
+        return read_colmap_binary(model_dir)
+    raise ColmapError(f"{model_dir}: no COLMAP model (cameras.txt or cameras.bin); pass the sparse/0 folder")
 
 
 def write_colmap_text(model_dir: str | Path, names: list[str], c2w: np.ndarray, K: np.ndarray, width: int, height: int):

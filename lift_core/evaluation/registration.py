@@ -55,15 +55,15 @@ def _read_rgb(path: Path) -> np.ndarray:
 
 
 def colmap_source(root: str | Path, size: int | None = None) -> GroundTruthScene:
-    """Read a scene folder with images/ and sparse/0 (COLMAP text); frames in file order form one chain.
+    """Read a scene folder with images/ and sparse/0 (COLMAP text or binary); frames in file order form one chain.
 
     All images must share one pinhole camera; `size` resizes so the longest side is `size` pixels.
     """
-    from lift_core.evaluation.colmap import read_colmap_text
+    from lift_core.evaluation.colmap import read_colmap
 
     root = Path(root)
     model_dir = root / "sparse" / "0" if (root / "sparse" / "0").is_dir() else root / "sparse"
-    model = read_colmap_text(model_dir)
+    model = read_colmap(model_dir)
     images, c2w = [], []
     for im in model.images:
         images.append(_read_rgb(root / "images" / im.name))

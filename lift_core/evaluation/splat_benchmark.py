@@ -151,8 +151,10 @@ def _score(gaussians, views: list[TrainView], background: torch.Tensor, lpips) -
     return row
 
 
-def synthetic_ablation(scene: AblationScene, settings: TrainingSettings, variants: list[str]) -> list[dict]:
-    """Train each variant (names of ABLATION_VARIANTS) with the same budget; return one benchmark row each."""
+def synthetic_ablation(scene: AblationScene, settings: TrainingSettings, variants: list[str],
+                       on_row=None) -> list[dict]:
+    """Train each variant (names of ABLATION_VARIANTS) with the same budget; return one benchmark row each
+    (`on_row` is called with each row as it is finished)."""
     metric = LPIPS("alex") if LPIPS.available("alex") else None
     total = settings.vanilla_iterations + settings.distortion_iterations
     rows = []
@@ -168,4 +170,6 @@ def synthetic_ablation(scene: AblationScene, settings: TrainingSettings, variant
         rows.append({"variant": name, "train_views": len(scene.clean), "test_views": len(scene.test),
                      "iterations": trainer.step, **_score(result, scene.test, trainer.background, metric),
                      "seconds": round(time.perf_counter() - start, 1), "gaussians": len(result)})
+        if on_row is not None:
+            on_row(rows[-1])
     return rows

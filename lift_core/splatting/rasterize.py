@@ -235,11 +235,41 @@ def rasterize_tiles(means, quats, scales, opacities, colors, viewmat, K, width: 
     return RenderOutput(untile(rgb), untile(acc), untile(depth), proj)
 
 
+def rasterize_gsplat(means, quats, scales, opacities, colors, viewmat, K, width: int, height: int,
+                     background=None) -> RenderOutput:
+    """The same rendering by gsplat's CUDA `rasterization` (the `cuda` extra, gsplat 1.5.3; tensors on a CUDA device).
+
+    gsplat renders colour premultiplied by alpha and the expected depth ("RGB+ED"); the background is composited here
+    as in the torch backend. Its radii are per axis from 1.5 on: the larger is kept. Held against the torch backend by
+    tests/gpu/compare_rasterizers.py on a GPU.
+    """
+    try:
+        import gsplat
+    except ImportError as exc:
+        raise RuntimeError("the gsplat rasterizer needs pip install -e '.[cuda]' (gsplat 1.5.3) and a CUDA GPU; "
+                           "use backend 'torch' on a CPU") from exc
+    render, alphas, meta = gsplat.rasterization(
+        means, quats, scales, opacities, colors, viewmat[None], K[None], width, height, near_plane=NEAR,
+        eps2d=EPS_2D, packed=False, render_mode="RGB+ED", rasterize_mode="classic")
+    alpha = alphas[0, ..., 0]
+    rgb = render[0, ..., :3]
+    if background is not None:
+        rgb = rgb + (1.0 - alpha)[..., None] * background
+    radii = meta["radii"][0]
+    if radii.ndim == 2:
+        radii = radii.max(dim=-1).values
+    proj = Projected(meta["means2d"][0], meta["conics"][0], meta["depths"][0], radii, opacities)
+    return RenderOutput(rgb, alpha, render[0, ..., 3], proj)
+
+
 def rasterize(means, quats, scales, opacities, colors, viewmat, K, width: int, height: int, background=None,
               backend: str = "torch", settings: RasterSettings | None = None) -> RenderOutput:
-    """Render Gaussians (see module docstring); backend "torch" (CPU tiles) or "dense" (reference)."""
+    """Render Gaussians (see module docstring); backend "torch" (CPU tiles), "gsplat" (CUDA) or "dense"
+    (reference)."""
+    if backend == "gsplat":
+        return rasterize_gsplat(means, quats, scales, opacities, colors, viewmat, K, width, height, background)
     if backend == "dense":
         return rasterize_dense(means, quats, scales, opacities, colors, viewmat, K, width, height, background)
     if backend == "torch":
         return rasterize_tiles(means, quats, scales, opacities, colors, viewmat, K, width, height, background, settings)
-    raise ValueError(f"unknown rasterizer backend {backend!r}; allowed: torch, dense")
+    raise ValueError(f"unknown rasterizer backend {backend!r}; allowed: torch, gsplat, dense")

@@ -146,7 +146,8 @@ class Trainer:
 
     def _stamp(self, view: TrainView) -> torch.Tensor:
         if self.s.one_axis_stamp:
-            index = self.views.index(view) if view in self.views else 0
+            # Frame order along one axis; views are found by identity (their tensors make == ambiguous).
+            index = next(i for i, v in enumerate(self.views) if v is view)
             return torch.tensor([2.0 * index / max(len(self.views) - 1, 1) - 1.0, 0.0])
         return view.stamp
 
