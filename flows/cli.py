@@ -279,9 +279,7 @@ def cmd_lift(args) -> int:
     from lift_core.config import with_overrides
     from lift_core.images import read_input_image
 
-    config = load_config(args.config)
-    if args.set:
-        config = with_overrides(config, args.set)
+    config = with_overrides(load_config(args.config), args.set or [])
     read_input_image(args.image, config.input.min_side, config.input.max_side)   # fail before Prefect starts
     from lift_core.pipeline import missing_checkpoints
 

@@ -31,6 +31,7 @@ from tasks.stages import (
     in_workspace,
     ingest_image,
     match_pairs,
+    read_gaussians,
     train,
 )
 from tasks.workspace import StageRef, Workspace
@@ -47,7 +48,7 @@ class LiftOptions(BaseModel):
 
 
 def resolve_config(options: LiftOptions) -> LiftConfig:
-    return with_overrides(load_config(options.config), options.set) if options.set else load_config(options.config)
+    return with_overrides(load_config(options.config), options.set)
 
 
 def run_folder(options: LiftOptions, ws: Workspace, image: str, digest: str) -> Path:
@@ -117,8 +118,6 @@ def lift(image: str, options: LiftOptions = LiftOptions()) -> dict:
     gaussians = log.run("training", train, ws, inp, clips, registration, calibrated, config)
     video = log.run("video", render_video, ws, inp, gaussians, registration, config)
     files = log.run("export", export, ws, inp, clips, registration, calibrated, gaussians, video, config, str(out))
-
-    from tasks.stages import read_gaussians
 
     training_log = read_gaussians(ws, gaussians)[1]["log"]
     refs = {"input": inp, "clips": clips, "mono": mono, "matches": matches, "registration": registration,

@@ -53,16 +53,11 @@ def video_path(plan: Plan, c2w: np.ndarray, num_frames: int, sweep: float) -> np
     """Return a closed camera loop [num_frames, 4, 4] (OpenCV c2w) through the registered views `c2w` [V, 4, 4]: it
     visits, in turn, the view a fraction `sweep` along each first-level clip (left, up, right, down as planned),
     rotations by slerp and centres by lerp between them, so it sweeps the region the clips cover."""
-    keys = []
-    for clip in (c for c in plan.clips if c.level == 1):
-        k = int(round(sweep * (len(clip.views) - 1)))
-        keys.append(c2w[clip.views[max(k, 1)]])
+    order = {"left": 0, "up": 1, "right": 2, "down": 3}
+    first_level = sorted((c for c in plan.clips if c.level == 1), key=lambda c: order[c.direction])
+    keys = [c2w[c.views[max(int(round(sweep * (len(c.views) - 1))), 1)]] for c in first_level]
     if len(keys) == 1:
         keys = [c2w[0], keys[0]]
-    order = {"left": 0, "up": 1, "right": 2, "down": 3}
-    directions = [c.direction for c in plan.clips if c.level == 1]
-    if len(directions) == len(keys):
-        keys = [k for _, k in sorted(zip(directions, keys), key=lambda dk: order[dk[0]])]
     poses = []
     for f in range(num_frames):
         u = f * len(keys) / num_frames

@@ -29,11 +29,11 @@ from lift_core.config import (
 )
 from lift_core.depth import calibrate, make_depth_estimator
 from lift_core.generation import make_generator
-from lift_core.generation.base import FrameGenerator, clip_request
+from lift_core.generation.base import FrameGenerator, generate_checked
 from lift_core.matching import make_matcher, pair_graph, run_matcher
 from lift_core.matching.base import PairPointmaps
 from lift_core.splatting.gaussians import Gaussians, from_points
-from lift_core.splatting.trainer import Trainer, TrainView
+from lift_core.splatting.trainer import Trainer, TrainView, scene_extent
 from lift_core.trajectory import Clip, Plan
 
 
@@ -87,13 +87,7 @@ def generator_for(generation: GenerationSettings, depth: DepthSettings, scene: S
 def generate_clip(plan: Plan, clip: Clip, anchor: np.ndarray, config: LiftConfig) -> tuple[np.ndarray, dict]:
     """Return (frames [T, H, W, 3] uint8 of `clip`, frame 0 = `anchor`; facts about the generator)."""
     generator = generator_for(config.generation, config.depth, config.scene, config.render, config.distortion)
-    request = clip_request(plan, clip, anchor, input_K(config), config.generation.seed)
-    frames = generator.generate(request)
-    expected = (len(clip.views),) + anchor.shape
-    if frames.shape != expected or frames.dtype != np.uint8:
-        raise RuntimeError(f"generator {generator.name!r} returned {frames.shape} {frames.dtype} for clip "
-                           f"{clip.id!r}; expected {expected} uint8")
-    frames = frames.copy()
+    frames = generate_checked(generator, plan, clip, anchor, input_K(config), config.generation.seed).copy()
     frames[0] = anchor
     return frames, {"backend": generator.name, "weight_free": generator.weight_free}
 
@@ -194,10 +188,8 @@ def training_data(images: np.ndarray, c2w: np.ndarray, K_pointmap: np.ndarray, p
                          torch.from_numpy(plan.stamps[v]).float(), torch.from_numpy(depth[v]).float(), v == 0)
         hold = settings.holdout_every > 0 and v > 0 and v % settings.holdout_every == 0
         (held_out if hold else views).append(view)
-    centres = c2w[:, :3, 3]
-    extent = float(1.1 * np.linalg.norm(centres - centres.mean(0), axis=1).max())
     median_depth = float(np.median(depth[depth > 0])) if (depth > 0).any() else 1.0
-    return TrainingData(views, held_out, max(extent, 0.1 * median_depth))
+    return TrainingData(views, held_out, scene_extent(c2w[:, :3, 3], 0.1 * median_depth))
 
 
 def train_gaussians(points: np.ndarray, colours: np.ndarray, data: TrainingData, settings: TrainingSettings,

@@ -16,10 +16,11 @@ from prefect import get_run_logger, task
 from lift_core import pipeline
 from lift_core.alignment import register
 from lift_core.config import InputSettings, LiftConfig
+from lift_core.generation.frames import VIDEO_SUFFIXES
 from lift_core.images import ImageError, fit_to_size, read_input_image
 from lift_core.matching.base import PairPointmaps
 from lift_core.splatting.gaussians import PARAMS, Gaussians
-from lift_core.store import Store
+from lift_core.store import Store, content_digest
 from lift_core.trajectory import plan_trajectory
 from tasks.progress import ProgressBar
 from tasks.workspace import StageCache, StageRef, Workspace, digest
@@ -33,24 +34,30 @@ def in_workspace(stage_task, ws: Workspace):
     return stage_task.with_options(result_storage=ws.results)
 
 
-def _frames_source_digest(config: LiftConfig) -> str:
-    """Content digest of the user's clip folder (frames backend), so edited frames re-run what depends on them."""
+def _frames_source_digest(config: LiftConfig, clip_id: str) -> str:
+    """Content digest of the user's files for one clip (frames backend: its folder or video), so edited frames re-run
+    what depends on them."""
     root = Path(config.generation.frames_dir or "")
-    if not root.is_dir():
-        return "missing"
-    entries = sorted(p for p in root.rglob("*") if p.is_file())
-    return digest([[str(p.relative_to(root)), digest(p.read_bytes().hex())] for p in entries])
+    folder = root / clip_id
+    files = sorted(p for p in folder.iterdir() if p.is_file()) if folder.is_dir() else []
+    files += [root / f"{clip_id}{suffix}" for suffix in VIDEO_SUFFIXES if (root / f"{clip_id}{suffix}").is_file()]
+    return digest([[p.name, content_digest(p.read_bytes())] for p in files])
 
 
-def _generation_parts(config: LiftConfig) -> list:
+def _generation_parts(config: LiftConfig, clip_id: str) -> list:
     parts = [config.generation, config.input]
     if config.generation.backend == "warp":
         parts.append(config.depth)
     if config.generation.backend == "oracle":
         parts += [config.scene, config.render, config.distortion]
     if config.generation.backend == "frames":
-        parts.append(_frames_source_digest(config))
+        parts.append(_frames_source_digest(config, clip_id))
     return parts
+
+
+def _jsonable(value):
+    """`value` with numpy scalars turned into floats, as group attributes need."""
+    return json.loads(json.dumps(value, default=float))
 
 
 def _read(store: Store, ref: StageRef, name: str) -> np.ndarray:
@@ -93,7 +100,7 @@ def ingest_image(ws: Workspace, path: str, digest: str, settings: InputSettings)
 # --- stage 1: one clip --------------------------------------------------------------------------------------------
 
 GENERATE = StageCache(stage="clip", version="1", parts=lambda p: [p["anchor"].key, p["clip_id"], p["config"].trajectory,
-                                                                 *_generation_parts(p["config"])])
+                                                                 *_generation_parts(p["config"], p["clip_id"])])
 
 
 @task(name="generate-clip", cache_policy=GENERATE, tags=["gpu"], **PERSIST)
@@ -180,8 +187,7 @@ def align(ws: Workspace, image: StageRef, matches: StageRef, clips: list[StageRe
     for name in REGISTRATION_ARRAYS:
         store.write_array(group, name, getattr(registration, name))
     h, w = registration.depth.shape[1:]
-    log = json.loads(json.dumps(registration.log, default=float))
-    store.mark_complete(group, pointmap_size=[w, h], log=log, convention="OpenCV c2w, float64; K for pointmap_size")
+    store.mark_complete(group, pointmap_size=[w, h], log=_jsonable(registration.log), convention="OpenCV c2w, float64; K for pointmap_size")
     facts = {"pointmap_size": [w, h], "points": int(len(registration.points)), "focal_px": float(registration.K[0, 0])}
     return StageRef(stage="registration", key=key, image=image.image, group=group, facts=facts)
 
@@ -219,7 +225,7 @@ def calibrate_depth(ws: Workspace, image: StageRef, mono: StageRef, registration
     facts = {"space": fitted[0]["space"] if fitted else None, "views": len(fits),
              "median_scale": float(np.median([f["scale"] for f in fitted])) if fitted else None,
              "coarse_fallbacks": len(fits) - len(fitted)}
-    store.mark_complete(group, fits=json.loads(json.dumps(fits, default=float)), **facts)
+    store.mark_complete(group, fits=_jsonable(fits), **facts)
     return StageRef(stage="depth", key=key, image=image.image, group=group, facts=facts)
 
 
@@ -261,7 +267,7 @@ def train(ws: Workspace, image: StageRef, clips: list[StageRef], registration: S
     facts = {"gaussians": len(gaussians), "iterations": int(log["loss"][-1]["step"]) if log["loss"] else 0,
              "resumed_from": log["resumed_from"], "lpips_loss": lpips is not None,
              "train_views": len(data.views), "held_out_views": len(data.eval_views)}
-    store.mark_complete(group, sh_degree=gaussians.sh_degree, log=json.loads(json.dumps(log, default=float)), **facts)
+    store.mark_complete(group, sh_degree=gaussians.sh_degree, log=_jsonable(log), **facts)
     checkpoint.unlink(missing_ok=True)
     return StageRef(stage="gaussians", key=key, image=image.image, group=group, facts=facts)
 

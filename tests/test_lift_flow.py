@@ -64,6 +64,20 @@ def test_first_run_executes_every_stage_and_writes_the_outputs(first):
     assert json.loads((out / "report.json").read_text())["keys"] == report["keys"]
 
 
+def test_render_and_export_commands_work_on_a_run_folder(first, tmp_path, capsys):
+    from flows.cli import main
+
+    out, gaussians = first["out"], first["report"]["counts"]["gaussians"]
+    assert main(["render", str(out), "--frames", "5", "--width", "64", "--out", str(tmp_path / "v.mp4"), "--json"]) == 0
+    assert json.loads(capsys.readouterr().out.strip().splitlines()[-1])["size"] == [64, 48]
+    video = cv2.VideoCapture(str(tmp_path / "v.mp4"))
+    assert int(video.get(cv2.CAP_PROP_FRAME_COUNT)) == 5 and int(video.get(cv2.CAP_PROP_FRAME_WIDTH)) == 64
+    assert main(["export", str(out), "--format", "splat", "--out", str(tmp_path / "g.splat"), "--json"]) == 0
+    assert (tmp_path / "g.splat").stat().st_size == 32 * gaussians
+    assert main(["export", str(out / "gaussians.ply"), "--format", "ply", "--out", str(tmp_path / "g.splat")]) == 2
+    assert "exists" in capsys.readouterr().err
+
+
 def test_rerun_reports_every_stage_cached_and_takes_a_tenth_of_the_time(first, photo):
     started = time.perf_counter()
     state = run_lift(photo, first["ws"], first["out"])

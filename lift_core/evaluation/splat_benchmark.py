@@ -26,7 +26,7 @@ from lift_core.evaluation.metrics import LPIPS, psnr, ssim
 from lift_core.evaluation.registration import GroundTruthScene
 from lift_core.matching.flow import FlowMatcher
 from lift_core.splatting.gaussians import from_points
-from lift_core.splatting.trainer import Trainer, TrainView, render_view
+from lift_core.splatting.trainer import Trainer, TrainView, render_view, scene_extent
 
 
 def triangulated_points(scene: GroundTruthScene, views: list[int], pointmap_size: int = 96):
@@ -55,6 +55,19 @@ def to_view(scene: GroundTruthScene, v: int) -> TrainView:
                      torch.from_numpy(scene.K).float())
 
 
+def score_views(gaussians, views: list[TrainView], background: torch.Tensor) -> dict:
+    """PSNR, SSIM and LPIPS (AlexNet; None when its weights are not installed) of the Gaussians on `views`, means over
+    the views (no distortion offsets)."""
+    lpips = LPIPS("alex") if LPIPS.available("alex") else None
+    with torch.no_grad():
+        outs = [render_view(gaussians, v, background).rgb.clamp(0, 1) for v in views]
+        row = {"psnr": float(np.mean([psnr(o, v.image) for o, v in zip(outs, views)])),
+               "ssim": float(np.mean([float(ssim(o, v.image)) for o, v in zip(outs, views)])), "lpips": None}
+        if lpips is not None:
+            row["lpips"] = float(np.mean([float(lpips(o, v.image)) for o, v in zip(outs, views)]))
+    return row
+
+
 def splat_benchmark(scene: GroundTruthScene, test: list[int], settings: TrainingSettings,
                     max_seconds: float | None) -> dict:
     """Train vanilla 3DGS on all views but `test`; return the benchmark row with the PSNR-over-time curve."""
@@ -62,21 +75,12 @@ def splat_benchmark(scene: GroundTruthScene, test: list[int], settings: Training
     train = [v for v in range(len(scene.images)) if v not in test]
     points, colours = triangulated_points(scene, train)
     gaussians = from_points(points, colours)
-    centres = scene.c2w[train, :3, 3]
-    extent = float(1.1 * np.linalg.norm(centres - centres.mean(0), axis=1).max())
-    trainer = Trainer(gaussians, [to_view(scene, v) for v in train], settings, extent,
+    trainer = Trainer(gaussians, [to_view(scene, v) for v in train], settings, scene_extent(scene.c2w[train, :3, 3]),
                       eval_views=[to_view(scene, v) for v in test])
     remaining = None if max_seconds is None else max_seconds - (time.perf_counter() - start)
     result, log = trainer.train(max_seconds=remaining)
-    final = trainer.evaluate()
-    lpips = None
-    if LPIPS.available("alex"):
-        metric = LPIPS("alex")
-        with torch.no_grad():
-            lpips = float(np.mean([float(metric(render_view(result, to_view(scene, v), trainer.background).rgb.clamp(0, 1),
-                                                to_view(scene, v).image)) for v in test]))
     return {"variant": "vanilla", "train_views": len(train), "test_views": len(test), "iterations": trainer.step,
-            "psnr": final["psnr"], "ssim": final["ssim"], "lpips": lpips,
+            **score_views(result, trainer.eval_views, trainer.background),
             "seconds": round(time.perf_counter() - start, 1), "gaussians": len(result), "initial_points": len(points),
             "curve": [{"step": e["step"], "seconds": e["seconds"], "psnr": round(e.get("psnr", float("nan")), 3)}
                       for e in log["eval"]]}
@@ -122,7 +126,10 @@ def ablation_scene(seed: int, trajectory: TrajectorySettings, size: int, distort
         c2w = torch.from_numpy(plan.c2w[v]).float()
         stamp = torch.from_numpy(plan.stamps[v]).float()
         true_depth = torch.from_numpy(view.depth).float()
-        as_view = lambda rgb: TrainView(torch.from_numpy(rgb).float() / 255.0, c2w, Kt, stamp, true_depth, v == 0)  # noqa: E731
+
+        def as_view(rgb, c2w=c2w, stamp=stamp, true_depth=true_depth, is_input=v == 0):
+            return TrainView(torch.from_numpy(rgb).float() / 255.0, c2w, Kt, stamp, true_depth, is_input)
+
         if v > 0 and v % holdout == 0:
             test.append(as_view(view.rgb))
             continue
@@ -136,26 +143,13 @@ def ablation_scene(seed: int, trajectory: TrajectorySettings, size: int, distort
     median = float(np.median(depth[depth > 0]))
     points, colours = merge_point_cloud(np.stack(images), np.stack(c2w_train), K_half, depth,
                                         np.ones_like(depth), 0.5, 0.03 * median)
-    centres = plan.c2w[:, :3, 3]
-    extent = max(float(1.1 * np.linalg.norm(centres - centres.mean(0), axis=1).max()), 0.1 * median)
-    return AblationScene(clean, distorted, test, points, colours, extent)
-
-
-def _score(gaussians, views: list[TrainView], background: torch.Tensor, lpips) -> dict:
-    with torch.no_grad():
-        outs = [render_view(gaussians, v, background).rgb.clamp(0, 1) for v in views]
-        row = {"psnr": float(np.mean([psnr(o, v.image) for o, v in zip(outs, views)])),
-               "ssim": float(np.mean([float(ssim(o, v.image)) for o, v in zip(outs, views)])), "lpips": None}
-        if lpips is not None:
-            row["lpips"] = float(np.mean([float(lpips(o, v.image)) for o, v in zip(outs, views)]))
-    return row
+    return AblationScene(clean, distorted, test, points, colours, scene_extent(plan.c2w[:, :3, 3], 0.1 * median))
 
 
 def synthetic_ablation(scene: AblationScene, settings: TrainingSettings, variants: list[str],
                        on_row=None) -> list[dict]:
     """Train each variant (names of ABLATION_VARIANTS) with the same budget; return one benchmark row each
     (`on_row` is called with each row as it is finished)."""
-    metric = LPIPS("alex") if LPIPS.available("alex") else None
     total = settings.vanilla_iterations + settings.distortion_iterations
     rows = []
     for name in variants:
@@ -168,7 +162,7 @@ def synthetic_ablation(scene: AblationScene, settings: TrainingSettings, variant
                           variant, scene.extent)
         result, _ = trainer.train()
         rows.append({"variant": name, "train_views": len(scene.clean), "test_views": len(scene.test),
-                     "iterations": trainer.step, **_score(result, scene.test, trainer.background, metric),
+                     "iterations": trainer.step, **score_views(result, scene.test, trainer.background),
                      "seconds": round(time.perf_counter() - start, 1), "gaussians": len(result)})
         if on_row is not None:
             on_row(rows[-1])

@@ -56,6 +56,18 @@ def clip_request(plan: Plan, clip: Clip, anchor: np.ndarray, K: np.ndarray, seed
     )
 
 
+def generate_checked(generator: FrameGenerator, plan: Plan, clip: Clip, anchor: np.ndarray, K: np.ndarray,
+                     seed: int) -> np.ndarray:
+    """Return `generator`'s frames [T, H, W, 3] uint8 of `clip` from `anchor`; raise RuntimeError if it returned
+    another shape or dtype."""
+    frames = generator.generate(clip_request(plan, clip, anchor, K, seed))
+    expected = (len(clip.views),) + anchor.shape
+    if frames.shape != expected or frames.dtype != np.uint8:
+        raise RuntimeError(f"generator {generator.name!r} returned {frames.shape} {frames.dtype} for clip "
+                           f"{clip.id!r}; expected {expected} uint8")
+    return frames
+
+
 def run_plan(
     generator: FrameGenerator,
     plan: Plan,
@@ -74,13 +86,7 @@ def run_plan(
     frames[0] = image
     for level in plan.levels_of_clips():
         for clip in level:
-            clip_frames = generator.generate(clip_request(plan, clip, frames[clip.anchor], K, seed))
-            expected = (len(clip.views),) + image.shape
-            if clip_frames.shape != expected or clip_frames.dtype != np.uint8:
-                raise RuntimeError(
-                    f"generator {generator.name!r} returned {clip_frames.shape} {clip_frames.dtype} for clip "
-                    f"{clip.id!r}; expected {expected} uint8"
-                )
+            clip_frames = generate_checked(generator, plan, clip, frames[clip.anchor], K, seed)
             frames[list(clip.views[1:])] = clip_frames[1:]
             if on_clip is not None:
                 on_clip(clip, clip_frames)

@@ -25,18 +25,18 @@ def distort(image: np.ndarray, stamp: np.ndarray, settings: DistortionSettings, 
     out = image.astype(np.float32)
     if settings.displacement_px > 0:
         n = settings.displacement_cells + 1
+        def peak(f):
+            return max(float(np.linalg.norm(f, axis=-1).max()), 1e-6)
+
         if settings.coherence == "stamp":
+            # One smooth field per stamp axis, shared by all frames, scaled so that A alone peaks at displacement_px.
             axes = np.random.default_rng([settings.seed]).normal(size=(2, n, n, 2)).astype(np.float32)
-            grid = stamp[0] * axes[0] + stamp[1] * axes[1]
-            peak = np.linalg.norm(cv2.resize(axes[0], (W, H), interpolation=cv2.INTER_CUBIC), axis=-1).max()
-            scale = settings.displacement_px / max(float(peak), 1e-6)
+            field = cv2.resize((stamp[0] * axes[0] + stamp[1] * axes[1]).astype(np.float32), (W, H),
+                               interpolation=cv2.INTER_CUBIC)
+            field *= settings.displacement_px / peak(cv2.resize(axes[0], (W, H), interpolation=cv2.INTER_CUBIC))
         else:
-            grid = rng.normal(size=(n, n, 2)).astype(np.float32)
-        field = cv2.resize(grid.astype(np.float32), (W, H), interpolation=cv2.INTER_CUBIC)
-        if settings.coherence == "stamp":
-            field *= scale
-        else:
-            field *= settings.displacement_px * r / max(float(np.linalg.norm(field, axis=-1).max()), 1e-6)
+            field = cv2.resize(rng.normal(size=(n, n, 2)).astype(np.float32), (W, H), interpolation=cv2.INTER_CUBIC)
+            field *= settings.displacement_px * r / peak(field)
         xs, ys = np.meshgrid(np.arange(W, dtype=np.float32), np.arange(H, dtype=np.float32))
         out = cv2.remap(out, xs + field[..., 0], ys + field[..., 1], cv2.INTER_LINEAR, borderMode=cv2.BORDER_REFLECT)
     if settings.color_shift > 0:

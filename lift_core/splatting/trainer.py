@@ -51,6 +51,13 @@ def render_view(g: Gaussians, view: TrainView, background: torch.Tensor, offsets
                      background)
 
 
+def scene_extent(centres: np.ndarray, floor: float = 0.0) -> float:
+    """3DGS's scene extent: 1.1 x the largest distance of a camera centre [N, 3] from their mean (at least `floor`,
+    for views that barely move); position learning rates and densification thresholds scale with it."""
+    centres = np.asarray(centres)
+    return max(float(1.1 * np.linalg.norm(centres - centres.mean(0), axis=1).max()), floor)
+
+
 class Trainer:
     """Trains `gaussians` in place (their tensors become the optimised parameters) on `views`; see the module
     docstring. `checkpoint` is a file path: an existing one is resumed from, and it is rewritten every
