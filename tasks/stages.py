@@ -37,7 +37,9 @@ def in_workspace(stage_task, ws: Workspace):
 def _frames_source_digest(config: LiftConfig, clip_id: str) -> str:
     """Content digest of the user's files for one clip (frames backend: its folder or video), so edited frames re-run
     what depends on them."""
-    root = Path(config.generation.frames_dir or "")
+    if not config.generation.frames_dir:
+        return "no frames_dir"
+    root = Path(config.generation.frames_dir)
     folder = root / clip_id
     files = sorted(p for p in folder.iterdir() if p.is_file()) if folder.is_dir() else []
     files += [root / f"{clip_id}{suffix}" for suffix in VIDEO_SUFFIXES if (root / f"{clip_id}{suffix}").is_file()]
