@@ -38,43 +38,17 @@ def cmd_plan(args) -> int:
 
 
 def cmd_synth(args) -> int:
-    import cv2
-    import numpy as np
-
     from lift_core.config import SceneSettings
-    from lift_core.evaluation.colmap import write_colmap_text
-    from lift_core.synthetic import default_intrinsics, make_scene, render
-    from lift_core.trajectory import plan_trajectory
+    from lift_core.synthetic import write_scene_folder
 
     out = Path(args.out)
     if (out / "images").is_dir() and any((out / "images").iterdir()) and not args.overwrite:
         raise UsageError(f"--out {out}: already holds images; choose another folder or pass --overwrite")
-    settings = validate_settings(RenderSettings, {"width": args.size, "height": args.size}, "--size")
-    scene = make_scene(validate_settings(SceneSettings, {"seed": args.scene}, "--scene"))
-    plan = plan_trajectory(validate_settings(TrajectorySettings, args.plan, f"--plan {args.plan}"))
-    K = default_intrinsics(settings)
-    (out / "images").mkdir(parents=True, exist_ok=True)
-    (out / "depth").mkdir(exist_ok=True)
-    names = []
     start = time.perf_counter()
-    for v in range(plan.num_views):
-        view = render(scene, plan.c2w[v], K, settings)
-        name = f"{v:04d}.png"
-        cv2.imwrite(str(out / "images" / name), cv2.cvtColor(view.rgb, cv2.COLOR_RGB2BGR))
-        np.save(out / "depth" / f"{v:04d}.npy", view.depth)
-        names.append(name)
-    write_colmap_text(out / "sparse" / "0", names, plan.c2w, K, settings.width, settings.height)
-    meta = {
-        "scene": args.scene,
-        "views": plan.num_views,
-        "size": [settings.width, settings.height],
-        "plan": plan.summary(),
-        "depth": "z-depth float32 .npy, 0 = invalid",
-        "stamps": plan.stamps.tolist(),
-        "clip_of_view": list(plan.clip_of_view),
-    }
-    (out / "scene.json").write_text(json.dumps(meta, indent=1))
-    _emit({"out": str(out), "views": plan.num_views, "seconds": round(time.perf_counter() - start, 3)}, args.json)
+    meta = write_scene_folder(out, validate_settings(SceneSettings, {"seed": args.scene}, "--scene"),
+                              validate_settings(TrajectorySettings, args.plan, f"--plan {args.plan}"),
+                              validate_settings(RenderSettings, {"width": args.size, "height": args.size}, "--size"))
+    _emit({"out": str(out), "views": meta["views"], "seconds": round(time.perf_counter() - start, 3)}, args.json)
     return 0
 
 
@@ -312,6 +286,68 @@ def cmd_lift(args) -> int:
     return 0
 
 
+def scene_list(value: str | None, dataset: str) -> list[str] | None:
+    """--scenes: `a,b,c`, a scene-list YAML file, or the name of one in configs/scenes/ (e.g. `llff`)."""
+    import yaml
+
+    from lift_core.config import CONFIG_DIR
+
+    if not value:
+        return None
+    path = Path(value) if value.endswith((".yaml", ".yml")) else CONFIG_DIR / "scenes" / f"{value}.yaml"
+    if not path.is_file():
+        if value.endswith((".yaml", ".yml")):
+            raise UsageError(f"--scenes {value}: no such scene-list file")
+        return [name.strip() for name in value.split(",") if name.strip()]
+    data = yaml.safe_load(path.read_text()) or {}
+    if not isinstance(data, dict) or not isinstance(data.get("scenes"), list):
+        raise UsageError(f"{path}: a scene list needs `dataset:` and `scenes: [...]`")
+    if data.get("dataset", dataset) != dataset:
+        raise UsageError(f"{path}: lists {data['dataset']} scenes, not {dataset}; pass --dataset {data['dataset']}")
+    return [str(name) for name in data["scenes"]]
+
+
+def cmd_evaluate(args) -> int:
+    """Run the `benchmark` flow; print one JSON line per scene row, then the summary (exit 1 if a scene failed)."""
+    from lift_core.config import with_overrides
+    from lift_core.evaluation.datasets import scene_folders
+    from lift_core.pipeline import missing_checkpoints
+
+    config = with_overrides(load_config(args.config), args.set or [])
+    scenes = scene_list(args.scenes, args.dataset)
+    scene_folders(args.dataset, args.root, scenes)            # bad kind, root or names: fail before Prefect starts
+    missing = missing_checkpoints(config)
+    if missing:
+        raise UsageError("missing checkpoints:\n  " + "\n  ".join(missing))
+    from flows.evaluate import EvaluateOptions, benchmark
+
+    flow = benchmark
+    if args.dask:
+        try:
+            from prefect_dask import DaskTaskRunner
+        except ImportError:
+            raise UsageError("--dask needs prefect-dask: pip install prefect-dask") from None
+        flow = benchmark.with_options(task_runner=DaskTaskRunner(address=args.dask))
+    options = EvaluateOptions(config=args.config, set=args.set or [], workspace=args.workspace, out=args.out)
+    state = flow(args.dataset, str(Path(args.root).resolve()), scenes, options, args.workers, return_state=True)
+    if not state.is_completed():
+        try:
+            state.result()
+        except Exception as exc:  # noqa: BLE001 - the flow's failure is reported, whatever it is
+            print(f"lift3d evaluate: the benchmark failed: {type(exc).__name__}: {exc}", file=sys.stderr)
+        _emit({"status": "failed", "state": state.name}, args.json)
+        return 1
+    result = state.result()
+    summary = result["summary"]
+    if args.json:
+        for row in result["rows"]:
+            print(json.dumps(row, separators=(",", ":"), default=float))
+        print(json.dumps(summary, separators=(",", ":")))
+    else:
+        print((Path(summary["parquet"]).parent / "summary.md").read_text())
+    return 1 if summary["failed"] else 0
+
+
 def _run_folder_report(run: str) -> dict:
     path = Path(run) / "report.json"
     if not path.is_file():
@@ -459,6 +495,20 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--workers", type=int, help="parallel tasks (default 4)")
     p.add_argument("--json", action="store_true")
     p.set_defaults(func=cmd_lift)
+
+    p = sub.add_parser("evaluate", help="the single-view benchmark on a dataset (the benchmark flow)")
+    p.add_argument("--dataset", required=True, help="dataset kind: llff, dl3dv, tnt, colmap, synthetic")
+    p.add_argument("--root", required=True, help="the dataset folder (its sub-folders are scenes), or one scene")
+    p.add_argument("--scenes", help="a,b,c; a scene-list YAML; or a list in configs/scenes/ (llff, dl3dv, tnt)")
+    p.add_argument("--config", default="cpu-small", help="config preset or YAML file (default: cpu-small)")
+    p.add_argument("--set", action="append", metavar="KEY=VALUE", help="override a setting, e.g. "
+                   "evaluation.refine_iterations=200 (repeatable)")
+    p.add_argument("--workers", type=int, default=1, help="scenes evaluated at once (default 1)")
+    p.add_argument("--dask", metavar="ADDRESS", help="run scenes on a Dask cluster (needs prefect-dask)")
+    p.add_argument("--workspace", help="workspace folder (default: $LIFT3D_WORKSPACE or ~/.cache/lift3d)")
+    p.add_argument("--out", required=True, help="results folder: results.parquet, summary.md, scenes/<scene>/")
+    p.add_argument("--json", action="store_true", help="one JSON line per scene row, then the summary")
+    p.set_defaults(func=cmd_evaluate)
 
     p = sub.add_parser("render", help="render a lift run's Gaussians along its video loop into an mp4")
     p.add_argument("run", help="a lift run folder")

@@ -321,6 +321,28 @@ class TrainingSettings(Settings):
     field: DistortionFieldSettings = Field(default_factory=DistortionFieldSettings)
 
 
+# --- evaluation ----------------------------------------------------------------------------------------------------
+
+class EvaluationSettings(Settings):
+    """The single-view protocol on a dataset scene (docs/evaluation.md): which views, how the reconstruction is put
+    into the dataset's frame, how the ground-truth poses are refined, what is scored."""
+
+    input_view: str = Field(default="center", description="'center': the view nearest the mean camera position; "
+                            "otherwise an image name of the scene")
+    gt_views: int = Field(default=3, ge=1, le=64, description="ground-truth views: the input's K nearest by camera "
+                          "distance")
+    known_focal: bool = Field(default=True, description="the lift takes the input view's focal from the dataset "
+                              "(generation.fov_x_deg is set from it); False keeps the config's assumed field of view")
+    scale_source: Literal["auto", "depth", "points", "triangulation"] = Field(
+        default="auto", description="what fixes the reconstruction's scale: the dataset's depth of the input view, "
+        "its sparse points, or two-view triangulation with the nearest view (auto: the first one available)")
+    refine_iterations: int = Field(default=500, ge=0, description="test-pose refinement: Adam steps per view (0: off)")
+    refine_lr_rotation: float = Field(default=2e-3, gt=0, description="radians, cosine-decayed to 0")
+    refine_lr_translation: float = Field(default=2e-3, gt=0, description="times the median scene depth, cosine-decayed")
+    lpips_nets: tuple[Literal["alex", "vgg"], ...] = Field(default=("alex", "vgg"), description="LPIPS backbones "
+                                                           "scored when their weights are installed")
+
+
 # --- the whole configuration ---------------------------------------------------------------------------------------
 
 class LiftConfig(Settings):
@@ -338,6 +360,7 @@ class LiftConfig(Settings):
     training: TrainingSettings = Field(default_factory=TrainingSettings)
     input: InputSettings = Field(default_factory=InputSettings)
     output: OutputSettings = Field(default_factory=OutputSettings)
+    evaluation: EvaluationSettings = Field(default_factory=EvaluationSettings)
 
 
 CONFIG_DIR = Path(__file__).resolve().parent.parent / "configs"

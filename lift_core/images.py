@@ -60,16 +60,23 @@ def read_input_image(path: str | Path, min_side: int = 64, max_side: int = 8192)
     return cv2.cvtColor(image, cv2.COLOR_BGR2RGB), content_digest(data)
 
 
-def fit_to_size(image: np.ndarray, width: int, height: int) -> np.ndarray:
-    """Return `image` centre-cropped to the aspect of width x height and resized to it ([height, width, 3] uint8)."""
-    H, W = image.shape[:2]
+def fit_crop(W: int, H: int, width: int, height: int) -> tuple[int, int, int, int]:
+    """Return the centre crop (x0, y0, w, h) of a W x H image that has the aspect of width x height."""
     target = width / height
     if W / H > target:
         w = int(round(H * target))
-        image = image[:, (W - w) // 2:(W - w) // 2 + w]
-    else:
-        h = int(round(W / target))
-        image = image[(H - h) // 2:(H - h) // 2 + h]
-    interpolation = cv2.INTER_AREA if image.shape[1] > width else cv2.INTER_CUBIC
+        return (W - w) // 2, 0, w, H
+    h = int(round(W / target))
+    return 0, (H - h) // 2, W, h
+
+
+def fit_to_size(image: np.ndarray, width: int, height: int) -> np.ndarray:
+    """Return `image` centre-cropped to the aspect of width x height (`fit_crop`) and resized to it ([height, width,
+    3] uint8)."""
+    x0, y0, w, h = fit_crop(image.shape[1], image.shape[0], width, height)
+    image = image[y0:y0 + h, x0:x0 + w]
+    if (w, h) == (width, height):
+        return image.copy()
+    interpolation = cv2.INTER_AREA if w > width else cv2.INTER_CUBIC
     return cv2.resize(image, (width, height), interpolation=interpolation)
 

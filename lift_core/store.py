@@ -91,5 +91,13 @@ class Store:
         a = self._group[path]
         return a[...], dict(a.attrs)
 
+    def has_array(self, path: str) -> bool:
+        """Whether the array `<group>/<name>` exists (complete or not)."""
+        try:
+            self._group[path]
+        except KeyError:
+            return False
+        return True
+
     def chunks(self, path: str) -> tuple[int, ...]:
         return tuple(self._group[path].chunks)

@@ -173,6 +173,27 @@ def read_colmap(model_dir: str | Path) -> ColmapModel:
     raise ColmapError(f"{model_dir}: no COLMAP model (cameras.txt or cameras.bin); pass the sparse/0 folder")
 
 
+def read_colmap_points(model_dir: str | Path) -> np.ndarray | None:
+    """Return the model's 3-D points [M, 3] (points3D.txt or points3D.bin), or None when it has no points file or no
+    points (a model written by `write_colmap_text`)."""
+    model_dir = Path(model_dir)
+    text, binary = model_dir / "points3D.txt", model_dir / "points3D.bin"
+    points = []
+    if text.is_file():
+        for number, parts in _data_lines(text):
+            try:
+                points.append([float(x) for x in parts[1:4]])
+            except (ValueError, IndexError):
+                raise ColmapError(f"{text}:{number}: expected 'POINT3D_ID X Y Z R G B ERROR TRACK...'") from None
+    elif binary.is_file():
+        take, _ = _reader(binary)
+        for _ in range(take("<Q")[0]):
+            _, x, y, z, *_rgb, _error, track = take("<Q3d3BdQ")
+            take(f"<{2 * track}i")
+            points.append([x, y, z])
+    return np.asarray(points, dtype=np.float64).reshape(-1, 3) if points else None
+
+
 def write_colmap_text(model_dir: str | Path, names: list[str], c2w: np.ndarray, K: np.ndarray, width: int, height: int):
     """Write a PINHOLE COLMAP text model (one camera per image, no points) for poses c2w [N, 4, 4] and K [N or 1, 3, 3]."""
     model_dir = Path(model_dir)

@@ -47,43 +47,25 @@ def synthetic_source(seed: int, trajectory: TrajectorySettings, size: int) -> Gr
                             np.stack([v.depth for v in views]))
 
 
-def _read_rgb(path: Path) -> np.ndarray:
-    image = cv2.imread(str(path), cv2.IMREAD_COLOR)
-    if image is None:
-        raise FileNotFoundError(f"{path}: missing or not a readable image")
-    return cv2.cvtColor(image, cv2.COLOR_BGR2RGB)
+def _dataset_source(kind: str, root: str | Path, size: int | None) -> GroundTruthScene:
+    from lift_core.evaluation.datasets import read_scene
+
+    scene = read_scene(kind, root)
+    if np.abs(scene.K - scene.K[0]).max() > 1e-9:
+        raise ValueError(f"{root}: images use different intrinsics; the benchmark assumes one camera")
+    images = np.stack([scene.image(i) for i in range(len(scene))])
+    return _resized(GroundTruthScene(scene.name, images, scene.c2w, scene.K[0], chain_predecessor(len(images))), size)
 
 
 def colmap_source(root: str | Path, size: int | None = None) -> GroundTruthScene:
     """Read a scene folder with images/ and sparse/0 (COLMAP text or binary); frames in file order form one chain.
-
-    All images must share one pinhole camera; `size` resizes so the longest side is `size` pixels.
-    """
-    from lift_core.evaluation.colmap import read_colmap
-
-    root = Path(root)
-    model_dir = root / "sparse" / "0" if (root / "sparse" / "0").is_dir() else root / "sparse"
-    model = read_colmap(model_dir)
-    images, c2w = [], []
-    for im in model.images:
-        images.append(_read_rgb(root / "images" / im.name))
-        c2w.append(im.c2w)
-    cams = {model.cameras[im.camera_id].params for im in model.images}
-    if len(cams) != 1:
-        raise ValueError(f"{model_dir}: images use {len(cams)} different intrinsics; the benchmark assumes one camera")
-    cam = model.cameras[model.images[0].camera_id]
-    K = cam.K()
-    return _resized(GroundTruthScene(root.name, np.stack(images), np.stack(c2w), K, chain_predecessor(len(images))),
-                    size)
+    All images must share one camera; `size` resizes so the longest side is `size` pixels."""
+    return _dataset_source("colmap", root, size)
 
 
 def llff_source(root: str | Path, size: int | None = None) -> GroundTruthScene:
     """Read an LLFF scene (poses_bounds.npy + images/ in sorted name order); frames in file order form one chain."""
-    from lift_core.evaluation.llff import read_llff
-
-    scene = read_llff(root)
-    return _resized(GroundTruthScene(Path(root).name, scene.images, scene.c2w, scene.K, chain_predecessor(len(scene.images))),
-                    size)
+    return _dataset_source("llff", root, size)
 
 
 def _resized(scene: GroundTruthScene, size: int | None) -> GroundTruthScene:

@@ -1,0 +1,275 @@
+"""The single-view evaluation protocol (docs/evaluation.md).
+
+1. Views: the input view and K ground-truth views (`select_views`): by default the view nearest the mean camera
+   position, and its K nearest views by camera-centre distance.
+2. Every chosen view is centre-cropped to the lift's aspect and resized to its working resolution (`prepare_views`),
+   K adjusted. The input view is what the `lift` flow lifts; with `known_focal` its field of view is the dataset's.
+3. The reconstruction lives in the input camera's frame (input c2w = identity) at an arbitrary scale. The ground-truth
+   cameras are brought into that frame: X_rec = R_in^T (X_data - t_in) / s, with s the ratio of the dataset's depth
+   to the rendered depth at the input view (`estimate_scale`: the dataset's depth map, its sparse points, or depth
+   triangulated from the input and its nearest ground-truth view with the true cameras).
+4. Each ground-truth pose is refined with the Gaussians frozen (`refine_pose`, InstantSplat-style): Adam on a rotation
+   vector and a translation applied to the w2c, cosine-decayed learning rates, L1 on the rendered pixels; the pose with
+   the lowest loss seen is kept.
+5. Scores before and after refinement (`score_view`): PSNR, SSIM (the 3DGS SSIM: Gaussian window 11, sigma 1.5), LPIPS
+   (AlexNet and VGG when their weights are installed, None otherwise) and the mean L1 error.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+
+from lift_core.cameras import c2w_to_w2c, project_points, rotation_angle_deg, scale_intrinsics
+from lift_core.config import EvaluationSettings
+from lift_core.evaluation.datasets import DatasetError, DatasetScene
+from lift_core.evaluation.metrics import LPIPS, psnr, ssim
+from lift_core.images import fit_crop, fit_to_size
+from lift_core.splatting.gaussians import Gaussians, sh_to_rgb
+from lift_core.splatting.rasterize import rasterize
+
+MIN_SCALE_SAMPLES = 20
+
+
+@dataclass
+class EvalView:
+    """A chosen view at the working resolution: image [H, W, 3] uint8, dataset c2w [4, 4], K [3, 3], optional true
+    z-depth [H, W] (0 = unknown)."""
+
+    name: str
+    image: np.ndarray
+    c2w: np.ndarray
+    K: np.ndarray
+    depth: np.ndarray | None = None
+
+
+def select_views(c2w: np.ndarray, names: list[str], settings: EvaluationSettings) -> tuple[int, list[int]]:
+    """Return (input view index, ground-truth view indices nearest first) by the rule of `settings`."""
+    centres = c2w[:, :3, 3]
+    if len(centres) < settings.gt_views + 1:
+        raise DatasetError(f"the scene has {len(centres)} views; the protocol needs 1 input + {settings.gt_views} "
+                           "ground-truth views (lower evaluation.gt_views)")
+    if settings.input_view == "center":
+        first = int(np.argmin(np.linalg.norm(centres - centres.mean(0), axis=1)))
+    elif settings.input_view in names:
+        first = names.index(settings.input_view)
+    else:
+        raise DatasetError(f"evaluation.input_view {settings.input_view!r}: not an image of the scene; use 'center' "
+                           f"or one of {', '.join(names[:5])}{' ...' if len(names) > 5 else ''}")
+    distance = np.linalg.norm(centres - centres[first], axis=1)
+    distance[first] = np.inf
+    return first, [int(i) for i in np.argsort(distance, kind="stable")[:settings.gt_views]]
+
+
+def prepare_views(scene: DatasetScene, indices: list[int], width: int, height: int) -> list[EvalView]:
+    """Read views `indices`, undistorted, centre-cropped to the aspect of width x height and resized to it."""
+    views = []
+    for i in indices:
+        image = scene.image(i)
+        H, W = image.shape[:2]
+        x0, y0, w, h = fit_crop(W, H, width, height)
+        K = scene.K[i].copy()
+        K[0, 2] -= x0
+        K[1, 2] -= y0
+        depth = scene.depth(i)
+        if depth is not None:
+            import cv2
+
+            depth = cv2.resize(depth[y0:y0 + h, x0:x0 + w], (width, height), interpolation=cv2.INTER_NEAREST)
+        views.append(EvalView(scene.names[i], fit_to_size(image, width, height), scene.c2w[i],
+                              scale_intrinsics(K, (w, h), (width, height)), depth))
+    return views
+
+
+def fov_x_deg(K: np.ndarray, width: int) -> float:
+    """Horizontal field of view in degrees of K for an image `width` pixels wide."""
+    return math.degrees(2.0 * math.atan(width / (2.0 * float(K[0, 0]))))
+
+
+# --- rendering with a pose as a tensor ------------------------------------------------------------------------------
+
+def render(g: Gaussians, w2c: torch.Tensor, K: np.ndarray, width: int, height: int, background: torch.Tensor,
+           centre: torch.Tensor | None = None):
+    """Render canonical Gaussians with world-to-camera `w2c` [4, 4] (may require grad); view-dependent colour from
+    camera centre `centre` (default: the centre of w2c, detached)."""
+    if centre is None:
+        centre = -w2c[:3, :3].detach().T @ w2c[:3, 3].detach()
+    colors = sh_to_rgb(g.sh, g.means - centre, g.sh_degree)
+    return rasterize(g.means, g.quats, torch.exp(g.log_scales), torch.sigmoid(g.opacity_logits), colors, w2c,
+                     torch.from_numpy(np.asarray(K)).float(), width, height, background)
+
+
+def _tensor(a: np.ndarray) -> torch.Tensor:
+    return torch.from_numpy(np.asarray(a, np.float64)).float()
+
+
+# --- alignment into the reconstruction's frame ----------------------------------------------------------------------
+
+def estimate_scale(g: Gaussians, K_rec: np.ndarray, views: list[EvalView], points: np.ndarray | None,
+                   settings: EvaluationSettings, background: torch.Tensor) -> tuple[float, str]:
+    """Return (s, source): dataset units per reconstruction unit, from depth at the input view `views[0]`."""
+    inp = views[0]
+    H, W = inp.image.shape[:2]
+    with torch.no_grad():
+        out = render(g, torch.eye(4), K_rec, W, H, background)
+    rendered = np.where(out.alpha.numpy() > 0.5, out.depth.numpy(), 0.0)
+    order = ["depth", "points", "triangulation"] if settings.scale_source == "auto" else [settings.scale_source]
+    for source in order:
+        true_depth = _true_depth(source, inp, views, points)
+        if true_depth is None:
+            if settings.scale_source != "auto":
+                raise DatasetError(f"evaluation.scale_source={source}: the scene has no {source} for the input view; "
+                                   "use 'auto'")
+            continue
+        if true_depth.shape != rendered.shape:
+            import cv2
+
+            rendered_at = cv2.resize(rendered, true_depth.shape[::-1], interpolation=cv2.INTER_NEAREST)
+        else:
+            rendered_at = rendered
+        valid = (true_depth > 0) & (rendered_at > 0)
+        if valid.sum() >= MIN_SCALE_SAMPLES:
+            return float(np.median(true_depth[valid] / rendered_at[valid])), source
+    raise DatasetError("cannot fix the reconstruction's scale: too few pixels with both a rendered and a dataset depth")
+
+
+def _true_depth(source: str, inp: EvalView, views: list[EvalView], points: np.ndarray | None) -> np.ndarray | None:
+    """The dataset's z-depth of the input view as a map (0 = unknown), from `source`, or None if unavailable."""
+    H, W = inp.image.shape[:2]
+    if source == "depth":
+        return inp.depth
+    if source == "points":
+        if points is None or len(points) < MIN_SCALE_SAMPLES:
+            return None
+        uv, z = project_points(points, inp.c2w, inp.K)
+        inside = (z > 0) & (uv[:, 0] >= 0) & (uv[:, 0] < W) & (uv[:, 1] >= 0) & (uv[:, 1] < H)
+        depth = np.zeros((H, W))
+        cols, rows = uv[inside, 0].astype(int), uv[inside, 1].astype(int)
+        order = np.argsort(-z[inside])                     # nearest point last, so it wins its pixel
+        depth[rows[order], cols[order]] = z[inside][order]
+        return depth
+    if source == "triangulation":
+        from lift_core.matching.flow import FlowMatcher
+
+        other = views[1]
+        matcher = FlowMatcher(min(96, max(H, W)), max(H, W), focal_prior_px=float(inp.K[0, 0]))
+        pm = matcher.match(np.stack([inp.image, other.image]), [(0, 1)])[0]
+        baseline = float(np.linalg.norm(other.c2w[:3, 3] - inp.c2w[:3, 3]))
+        return np.where(pm.conf_i > 0.3, pm.pts_i[..., 2] * baseline, 0.0)
+    raise ValueError(f"unknown scale source {source!r}")
+
+
+def to_reconstruction(c2w: np.ndarray, c2w_input: np.ndarray, scale: float) -> np.ndarray:
+    """Return dataset pose c2w [4, 4] in the reconstruction's frame (input camera = identity, scale 1/s)."""
+    rel = c2w_to_w2c(c2w_input) @ c2w
+    rel[:3, 3] /= scale
+    return rel
+
+
+def to_dataset(c2w_rec: np.ndarray, c2w_input: np.ndarray, scale: float) -> np.ndarray:
+    """Inverse of `to_reconstruction`."""
+    rel = np.array(c2w_rec, np.float64)
+    rel[:3, 3] *= scale
+    return c2w_input @ rel
+
+
+# --- test-pose refinement -------------------------------------------------------------------------------------------
+
+def _skew(w: torch.Tensor) -> torch.Tensor:
+    z = torch.zeros((), dtype=w.dtype)
+    return torch.stack([torch.stack([z, -w[2], w[1]]), torch.stack([w[2], z, -w[0]]), torch.stack([-w[1], w[0], z])])
+
+
+def refine_pose(g: Gaussians, view: EvalView, c2w_rec: np.ndarray, settings: EvaluationSettings,
+                background: torch.Tensor, depth_unit: float) -> tuple[np.ndarray, dict]:
+    """Refine a ground-truth pose c2w_rec [4, 4] (reconstruction frame) against the frozen Gaussians; return (the
+    best pose seen, {"l1_start", "l1_best", "best_step", "iterations"}). Translation steps are `depth_unit` (the
+    median scene depth) times the learning rate."""
+    H, W = view.image.shape[:2]
+    target = torch.from_numpy(view.image).float() / 255.0
+    w2c0 = _tensor(c2w_to_w2c(c2w_rec))
+    centre = _tensor(c2w_rec[:3, 3])
+    rot = torch.zeros(3, requires_grad=True)
+    trans = torch.zeros(3, requires_grad=True)
+    optimizer = torch.optim.Adam([{"params": [rot], "lr": settings.refine_lr_rotation},
+                                  {"params": [trans], "lr": settings.refine_lr_translation * depth_unit}])
+    base_lrs = [group["lr"] for group in optimizer.param_groups]
+    bottom = torch.tensor([[0.0, 0.0, 0.0, 1.0]])
+
+    def pose() -> torch.Tensor:
+        """w2c = [R(rot) | trans] @ w2c0."""
+        R_delta = torch.matrix_exp(_skew(rot))
+        top = torch.cat([R_delta @ w2c0[:3, :3], (R_delta @ w2c0[:3, 3] + trans)[:, None]], 1)
+        return torch.cat([top, bottom], 0)
+
+    best = (math.inf, np.asarray(c2w_rec, np.float64), 0)
+    start = None
+    T = settings.refine_iterations
+    for step in range(T + 1):
+        w2c = pose()
+        loss = (render(g, w2c, view.K, W, H, background, centre).rgb - target).abs().mean()
+        value = float(loss.detach())
+        if start is None:
+            start = value
+        if value < best[0]:
+            best = (value, c2w_to_w2c(w2c.detach().double().numpy()), step)
+        if step == T:
+            break
+        for group, lr in zip(optimizer.param_groups, base_lrs):
+            group["lr"] = 0.5 * lr * (1.0 + math.cos(math.pi * step / T))
+        optimizer.zero_grad()
+        loss.backward()
+        optimizer.step()
+    return best[1], {"l1_start": start, "l1_best": best[0], "best_step": best[2], "iterations": T}
+
+
+# --- scores ---------------------------------------------------------------------------------------------------------
+
+def lpips_models(nets) -> dict[str, LPIPS | None]:
+    """LPIPS models by net name ("alex", "vgg"); None where the weights are not installed."""
+    return {net: LPIPS(net) if LPIPS.available(net) else None for net in nets}
+
+
+def score_view(g: Gaussians, view: EvalView, c2w_rec: np.ndarray, background: torch.Tensor,
+               lpips: dict[str, LPIPS | None]) -> dict:
+    """PSNR, SSIM, LPIPS per net (None when unavailable) and mean L1 of the Gaussians rendered at c2w_rec."""
+    H, W = view.image.shape[:2]
+    target = torch.from_numpy(view.image).float() / 255.0
+    with torch.no_grad():
+        rgb = render(g, _tensor(c2w_to_w2c(c2w_rec)), view.K, W, H, background).rgb.clamp(0, 1)
+        row = {"psnr": psnr(rgb, target), "ssim": float(ssim(rgb, target)), "l1": float((rgb - target).abs().mean())}
+        for net, model in lpips.items():
+            key = "lpips" if net == "alex" else f"lpips_{net}"
+            row[key] = None if model is None else float(model(rgb, target))
+    return row
+
+
+def evaluate_views(g: Gaussians, K_rec: np.ndarray, views: list[EvalView], points: np.ndarray | None,
+                   settings: EvaluationSettings, background: torch.Tensor) -> dict:
+    """Run steps 3-5 on views[0] (input) and views[1:] (ground truth); return the scene's scores: per view and
+    means, before (`*_before`) and after refinement."""
+    scale, source = estimate_scale(g, K_rec, views, points, settings, background)
+    lpips = lpips_models(settings.lpips_nets)
+    per_view = []
+    depth_unit = float(torch.median(g.means[:, 2]).clamp_min(1e-3))
+    for view in views[1:]:
+        start = to_reconstruction(view.c2w, views[0].c2w, scale)
+        before = score_view(g, view, start, background, lpips)
+        refined, log = refine_pose(g, view, start, settings, background, depth_unit) \
+            if settings.refine_iterations > 0 else (start, {"best_step": 0})
+        after = score_view(g, view, refined, background, lpips)
+        moved = np.linalg.norm(refined[:3, 3] - start[:3, 3]) * scale
+        per_view.append({"view": view.name, **{f"{k}_before": v for k, v in before.items()}, **after,
+                         "best_step": log["best_step"],
+                         "rotation_change_deg": float(rotation_angle_deg(refined[:3, :3], start[:3, :3])),
+                         "translation_change": float(moved),
+                         "c2w_refined": to_dataset(refined, views[0].c2w, scale).tolist()})
+    keys = [k for k, v in per_view[0].items() if isinstance(v, float) or v is None]
+    means = {k: None if any(r[k] is None for r in per_view) else float(np.mean([r[k] for r in per_view]))
+             for k in keys if not k.endswith("_change") and k != "best_step"}
+    return {**means, "scale": scale, "scale_source": source, "input_view": views[0].name,
+            "gt_views": [v.name for v in views[1:]],
+            "refined_lower": sum(r["l1"] < r["l1_before"] for r in per_view), "views": per_view}

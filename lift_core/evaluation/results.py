@@ -1,0 +1,77 @@
+"""Benchmark results: rows (one per scene x config) to Parquet, the summary with means per dataset, and markdown.
+
+The Parquet file keeps one row per (dataset, scene, config): a new run replaces the rows it re-evaluated and keeps
+the others, so several configs or partial runs accumulate in one file (pandas, Polars and DuckDB read it).
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pyarrow as pa
+import pyarrow.parquet as pq
+
+ROW_KEY = ("dataset", "scene", "config")
+METRICS = ("psnr", "ssim", "lpips", "lpips_vgg", "l1", "psnr_before", "ssim_before", "lpips_before",
+           "lpips_vgg_before", "l1_before")
+
+
+def write_parquet(rows: list[dict], path: str | Path) -> int:
+    """Merge `rows` into the Parquet file at `path` (replacing rows with the same dataset, scene and config);
+    return the number of rows the file holds."""
+    path = Path(path)
+    fresh = {tuple(r[k] for k in ROW_KEY) for r in rows}
+    kept = []
+    if path.is_file():
+        kept = [r for r in pq.read_table(path).to_pylist() if tuple(r.get(k) for k in ROW_KEY) not in fresh]
+    every = kept + rows
+    columns = list(dict.fromkeys(k for r in every for k in r))       # pyarrow takes the columns of row 0 alone
+    table = pa.Table.from_pylist([{k: r.get(k) for k in columns} for r in every])
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_suffix(".parquet.tmp")
+    pq.write_table(table, tmp)
+    tmp.replace(path)                      # never a half-written results file
+    return table.num_rows
+
+
+def _means(rows: list[dict]) -> dict:
+    out = {}
+    for key in METRICS:
+        values = [r.get(key) for r in rows]
+        out[key] = None if not values or any(v is None for v in values) else round(float(np.mean(values)), 4)
+    return out
+
+
+def summarize(rows: list[dict]) -> dict:
+    """The summary: scene and failure counts, metric means over the scenes that finished (None where a metric is
+    unavailable for any of them), and the same per dataset."""
+    ok = [r for r in rows if r["status"] == "ok"]
+    datasets = sorted({r["dataset"] for r in rows})
+    return {"scenes": len(rows), "failed": len(rows) - len(ok), **_means(ok),
+            "by_dataset": {d: {"scenes": sum(r["dataset"] == d for r in rows),
+                               **_means([r for r in ok if r["dataset"] == d])} for d in datasets}}
+
+
+def _cell(value) -> str:
+    if value is None:
+        return "n/a"
+    return f"{value:.3f}" if isinstance(value, float) else str(value)
+
+
+def to_markdown(rows: list[dict], summary: dict) -> str:
+    """Per-scene table and the means per dataset (LPIPS n/a where the weights are not installed)."""
+    cols = ("psnr", "ssim", "lpips", "psnr_before", "l1_before", "l1")
+    lines = ["# Benchmark", "", f"{summary['scenes']} scenes, {summary['failed']} failed.", "",
+             "| dataset | scene | config | status | " + " | ".join(cols) + " |",
+             "|---" * (4 + len(cols)) + "|"]
+    for r in rows:
+        cells = [_cell(r.get(c)) for c in cols] if r["status"] == "ok" else [""] * len(cols)
+        status = r["status"] if r["status"] == "ok" else f"failed: {r.get('error', '')[:80]}"
+        lines.append(f"| {r['dataset']} | {r['scene']} | {r['config']} | {status} | " + " | ".join(cells) + " |")
+    lines += ["", "## Means per dataset (after test-pose refinement)", "",
+              "| dataset | scenes | PSNR | SSIM | LPIPS (alex) | PSNR before refinement |", "|---|---|---|---|---|---|"]
+    for d, m in summary["by_dataset"].items():
+        lines.append(f"| {d} | {m['scenes']} | {_cell(m['psnr'])} | {_cell(m['ssim'])} | {_cell(m['lpips'])} | "
+                     f"{_cell(m['psnr_before'])} |")
+    return "\n".join(lines) + "\n"
