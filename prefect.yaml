@@ -19,3 +19,14 @@ deployments:
         config: cpu-small
     work_pool:
       name: lift3d-process
+
+  - name: benchmark
+    description: the single-view benchmark on a dataset (dataset, root, scenes; results in options.out)
+    entrypoint: flows/evaluate.py:benchmark
+    tags: [lift3d]
+    parameters:
+      options:
+        config: cpu-small
+      workers: 1
+    work_pool:
+      name: lift3d-process

@@ -304,7 +304,7 @@ def scene_list(value: str | None, dataset: str) -> list[str] | None:
         raise UsageError(f"{path}: a scene list needs `dataset:` and `scenes: [...]`")
     if data.get("dataset", dataset) != dataset:
         raise UsageError(f"{path}: lists {data['dataset']} scenes, not {dataset}; pass --dataset {data['dataset']}")
-    return [str(name) for name in data["scenes"]]
+    return [str(name) for name in data["scenes"]] or None          # an empty list: every scene in the root
 
 
 def cmd_evaluate(args) -> int:

@@ -6,18 +6,23 @@
 
 Then `prefect deployment run 'lift/lift' --param image=/abs/path/photo.jpg` lifts a photo; the `options` parameter
 (config, set, workspace, out: see flows.lift.LiftOptions) is a pydantic model that Prefect validates.
+`prefect deployment run 'benchmark/benchmark' --param dataset=llff --param root=/data/nerf_llff_data` evaluates a
+dataset (options: flows.evaluate.EvaluateOptions; `scenes` and `workers` too).
 """
 
 from __future__ import annotations
 
 from prefect import serve
 
+from flows.evaluate import benchmark
 from flows.lift import lift
 
 
 def deployments() -> list:
     return [lift.to_deployment(name="lift", description="lift one image to 3D Gaussians (cpu-small by default)",
-                               tags=["lift3d"])]
+                               tags=["lift3d"]),
+            benchmark.to_deployment(name="benchmark", description="the single-view benchmark on a dataset",
+                                    tags=["lift3d"])]
 
 
 if __name__ == "__main__":

@@ -17,6 +17,7 @@ from pathlib import Path
 from prefect import flow, task
 from prefect.artifacts import create_markdown_artifact, create_table_artifact
 from prefect.task_runners import ThreadPoolTaskRunner
+from prefect.transactions import CommitMode, transaction
 from pydantic import BaseModel, Field
 
 import lift_core
@@ -96,8 +97,13 @@ def evaluate_scene(dataset: str, folder: str, options: EvaluateOptions = Evaluat
 @task(name="scene-result", cache_policy=SCENE, **PERSIST)
 def scene_result(ws: Workspace, kind: str, folder: str, scene_digest: str, config: LiftConfig,
                  options: EvaluateOptions) -> dict:
-    """One scene's row, by the `evaluate_scene` flow; `config` (options resolved) and the digest key the cache."""
-    return evaluate_scene(kind, folder, options)
+    """One scene's row, by the `evaluate_scene` flow; `config` (options resolved) and the digest key the cache.
+
+    Tasks run inside a task join its transaction, and Prefect commits their cache records only when it commits; an
+    eager transaction around the flow commits each stage's record as the stage finishes, so a crash mid-scene loses
+    only the stage that was running."""
+    with transaction(commit_mode=CommitMode.EAGER):
+        return evaluate_scene(kind, folder, options)
 
 
 def failed_row(dataset: str, scene: str, config: LiftConfig, error: str) -> dict:

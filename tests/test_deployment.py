@@ -1,5 +1,6 @@
-"""The `lift` deployment end to end on a real Prefect server (SQLite, 127.0.0.1) with a process worker: registered
-from prefect.yaml by `prefect deploy`, run by `prefect deployment run --watch`; server and worker stopped by pid."""
+"""The `lift` and `benchmark` deployments end to end on a real Prefect server (SQLite, 127.0.0.1) with a process
+worker: registered from prefect.yaml by `prefect deploy`, run by `prefect deployment run --watch`; server and worker
+stopped by pid."""
 
 from __future__ import annotations
 
@@ -13,8 +14,12 @@ import time
 import urllib.request
 from pathlib import Path
 
+import pyarrow.parquet as pq
 import pytest
 import yaml
+
+from lift_core.config import RenderSettings, SceneSettings, TrajectorySettings
+from lift_core.synthetic import write_scene_folder
 
 pytestmark = pytest.mark.slow
 REPO = Path(__file__).resolve().parent.parent
@@ -50,7 +55,7 @@ def stop(process: subprocess.Popen) -> None:
             process.wait()
 
 
-def test_lift_deployment_runs_to_completion_on_a_server_with_a_process_worker(tmp_path, photo):
+def test_lift_and_benchmark_deployments_run_to_completion_on_a_server_with_a_process_worker(tmp_path, photo):
     port = free_port()
     api = f"http://127.0.0.1:{port}/api"
     env = {**os.environ, "PREFECT_HOME": str(tmp_path / "home"), "PREFECT_API_URL": api, "LIFT3D_REPO": str(REPO),
@@ -82,6 +87,19 @@ def test_lift_deployment_runs_to_completion_on_a_server_with_a_process_worker(tm
         report = json.loads((out / "report.json").read_text())
         assert {row["state"] for row in report["stages"]} == {"Completed"}
         assert (out / "gaussians.ply").stat().st_size > 0 and report["config"] == "tiny"
+
+        # the benchmark deployment: one synthetic scene, two ground-truth views, a few refinement steps
+        write_scene_folder(tmp_path / "data" / "s0", SceneSettings(seed=0), TrajectorySettings.model_validate("tiny"),
+                           RenderSettings(width=48, height=48))
+        cli("--no-prompt", "deploy", "--name", "benchmark")
+        results = tmp_path / "bench"
+        params = {"dataset": "synthetic", "root": str(tmp_path / "data"),
+                  "options": {"config": "tiny", "set": ["evaluation.refine_iterations=5", "evaluation.gt_views=2"],
+                              "workspace": str(tmp_path / "ws"), "out": str(results)}}
+        cli("deployment", "run", "benchmark/benchmark", "--params", json.dumps(params), "--watch", "--watch-timeout",
+            "600", timeout=660)
+        rows = pq.read_table(results / "results.parquet").to_pylist()
+        assert [(r["scene"], r["status"]) for r in rows] == [("s0", "ok")] and rows[0]["psnr"] > 10
     finally:
         for process in reversed(started):
             stop(process)

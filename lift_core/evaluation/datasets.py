@@ -161,8 +161,9 @@ def scene_folders(kind: str, root: str | Path, names: list[str] | None = None) -
     return folders
 
 
-def read_scene(kind: str, folder: str | Path, min_width: int = 0) -> DatasetScene:
-    """Read one scene folder of dataset `kind`; images_N/ is used when it is at least `min_width` wide."""
+def read_scene(kind: str, folder: str | Path, min_width: int | None = None) -> DatasetScene:
+    """Read one scene folder of dataset `kind`; with `min_width`, the smallest images_N/ at least that wide is read
+    instead of images/ (None: always the full resolution)."""
     folder = Path(folder)
     readers = {"llff": read_llff_scene, "dl3dv": read_dl3dv_scene, "tnt": read_colmap_scene,
                "colmap": read_colmap_scene, "synthetic": read_synthetic_scene}
@@ -181,12 +182,14 @@ def _listing(folder: Path) -> list[str]:
     return sorted(p.name for p in folder.iterdir() if p.suffix.lower() in IMAGE_SUFFIXES)
 
 
-def _image_folder(folder: Path, base: str, names: list[str], min_width: int, full_width: float,
+def _image_folder(folder: Path, base: str, names: list[str], min_width: int | None, full_width: float,
                   by_order: bool = False) -> tuple[list[Path], float]:
     """Return (the image files to read, their scale against the full resolution): those of the smallest `<base>_N`
     folder that is still `min_width` wide, else of `<base>`. Files match by name, or with `by_order` (LLFF, whose
     images_N files may be renamed) by sorted position."""
     best, best_scale = [folder / base / n for n in names], 1.0
+    if min_width is None:
+        return best, best_scale
     for candidate in folder.glob(f"{base}_*"):
         if not candidate.name[len(base) + 1:].isdigit() or not candidate.is_dir():
             continue
@@ -204,7 +207,7 @@ def _image_folder(folder: Path, base: str, names: list[str], min_width: int, ful
 
 # --- readers -------------------------------------------------------------------------------------------------------
 
-def read_llff_scene(folder: Path, min_width: int = 0) -> DatasetScene:
+def read_llff_scene(folder: Path, min_width: int | None = None) -> DatasetScene:
     pb_path = folder / "poses_bounds.npy"
     if not pb_path.is_file():
         raise DatasetError(f"{pb_path}: missing; an LLFF scene needs poses_bounds.npy beside images/")
@@ -219,8 +222,14 @@ def read_llff_scene(folder: Path, min_width: int = 0) -> DatasetScene:
         raise DatasetError(f"{full}: {len(names)} images but {pb_path.name} has {len(pb)} poses; they must match")
     c2w, hwf = llff_to_c2w(pb[:, :15].reshape(-1, 3, 5))
     H_full, W_full, f_full = hwf[0]
-    paths, s = _image_folder(folder, "images", names, min_width, W_full, by_order=True)
-    size = (round(W_full * s), round(H_full * s))
+    paths, _ = _image_folder(folder, "images", names, min_width, W_full, by_order=True)
+    first = cv2.imread(str(paths[0]), cv2.IMREAD_UNCHANGED)      # images/ itself may be smaller than hwf says
+    if first is None:
+        raise DatasetError(f"{paths[0]}: not a readable image")
+    size = (first.shape[1], first.shape[0])
+    if abs(size[1] / H_full - size[0] / W_full) > 1e-2:
+        raise DatasetError(f"{paths[0]}: is {size[0]}x{size[1]} but poses_bounds.npy says {W_full:.0f}x{H_full:.0f}; "
+                           "the aspect differs")
     # LLFF's hwf focal is for the full-resolution images, principal point at the centre.
     K = scale_intrinsics(intrinsics(f_full, f_full, W_full / 2, H_full / 2), (W_full, H_full), size)
     n = len(names)
@@ -251,7 +260,7 @@ def _colmap_distortion(model: str, p: tuple[float, ...]) -> Distortion:
                        "(colmap image_undistorter) and evaluate the undistorted folder")
 
 
-def read_colmap_scene(folder: Path, min_width: int = 0) -> DatasetScene:
+def read_colmap_scene(folder: Path, min_width: int | None = None) -> DatasetScene:
     model_dir = folder / "sparse" / "0" if (folder / "sparse" / "0").is_dir() else folder / "sparse"
     try:
         model = read_colmap(model_dir)
@@ -275,7 +284,7 @@ def read_colmap_scene(folder: Path, min_width: int = 0) -> DatasetScene:
                         np.array(sizes), distortion, files, points=read_colmap_points(model_dir))
 
 
-def read_synthetic_scene(folder: Path, min_width: int = 0) -> DatasetScene:
+def read_synthetic_scene(folder: Path, min_width: int | None = None) -> DatasetScene:
     scene = read_colmap_scene(folder, min_width)
     depth = [folder / "depth" / f"{Path(n).stem}.npy" for n in scene.names]
     missing = [p for p in depth if not p.is_file()]
@@ -286,7 +295,7 @@ def read_synthetic_scene(folder: Path, min_width: int = 0) -> DatasetScene:
     return scene
 
 
-def read_dl3dv_scene(folder: Path, min_width: int = 0) -> DatasetScene:
+def read_dl3dv_scene(folder: Path, min_width: int | None = None) -> DatasetScene:
     path = folder / "transforms.json"
     if not path.is_file():
         raise DatasetError(f"{path}: missing; a DL3DV scene is a nerfstudio folder with transforms.json")

@@ -9,8 +9,8 @@
    to the rendered depth at the input view (`estimate_scale`: the dataset's depth map, its sparse points, or depth
    triangulated from the input and its nearest ground-truth view with the true cameras).
 4. Each ground-truth pose is refined with the Gaussians frozen (`refine_pose`, InstantSplat-style): Adam on a rotation
-   vector and a translation applied to the w2c, cosine-decayed learning rates, L1 on the rendered pixels; the pose with
-   the lowest loss seen is kept.
+   vector and a translation applied to the w2c, cosine-decayed learning rates, L1 on the rendered pixels (clamped to
+   [0, 1], as scored); the pose with the lowest loss seen is kept, so refinement never raises the L1 error.
 5. Scores before and after refinement (`score_view`): PSNR, SSIM (the 3DGS SSIM: Gaussian window 11, sigma 1.5), LPIPS
    (AlexNet and VGG when their weights are installed, None otherwise) and the mean L1 error.
 """
@@ -210,7 +210,7 @@ def refine_pose(g: Gaussians, view: EvalView, c2w_rec: np.ndarray, settings: Eva
     T = settings.refine_iterations
     for step in range(T + 1):
         w2c = pose()
-        loss = (render(g, w2c, view.K, W, H, background, centre).rgb - target).abs().mean()
+        loss = (render(g, w2c, view.K, W, H, background, centre).rgb.clamp(0, 1) - target).abs().mean()
         value = float(loss.detach())
         if start is None:
             start = value

@@ -50,7 +50,7 @@ def synthetic_source(seed: int, trajectory: TrajectorySettings, size: int) -> Gr
 def _dataset_source(kind: str, root: str | Path, size: int | None) -> GroundTruthScene:
     from lift_core.evaluation.datasets import read_scene
 
-    scene = read_scene(kind, root)
+    scene = read_scene(kind, root, min_width=size)
     if np.abs(scene.K - scene.K[0]).max() > 1e-9:
         raise ValueError(f"{root}: images use different intrinsics; the benchmark assumes one camera")
     images = np.stack([scene.image(i) for i in range(len(scene))])

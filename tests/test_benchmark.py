@@ -1,0 +1,101 @@
+"""The benchmark flow end to end on three synthetic scenes (`lift3d evaluate --dataset synthetic`): killed after the
+first scene and re-run, it runs only the remaining scenes; a broken scene becomes a failed row and the others go on;
+results.parquet keeps one row per scene."""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pyarrow.parquet as pq
+import pytest
+
+from lift_core.config import RenderSettings, SceneSettings, TrajectorySettings
+from lift_core.synthetic import write_scene_folder
+
+pytestmark = pytest.mark.slow
+REPO = Path(__file__).resolve().parent.parent
+FAST = ["--config", "tiny", "--set", "evaluation.refine_iterations=10", "--set", "evaluation.gt_views=2"]
+
+
+def evaluate(root, ws, out, *extra):
+    return subprocess.Popen([sys.executable, "-m", "flows.cli", "evaluate", "--dataset", "synthetic", "--root",
+                             str(root), "--workspace", str(ws), "--out", str(out), "--json", *FAST, *extra],
+                            cwd=REPO, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                            start_new_session=True)
+
+
+def finish(proc) -> tuple[int, list[dict]]:
+    stdout, stderr = proc.communicate(timeout=900)
+    lines = [json.loads(line) for line in stdout.strip().splitlines()]
+    assert lines, stderr[-3000:]
+    return proc.returncode, lines
+
+
+@pytest.fixture(scope="module")
+def dataset(tmp_path_factory):
+    root = tmp_path_factory.mktemp("synthetic")
+    for seed in range(3):
+        write_scene_folder(root / f"scene{seed}", SceneSettings(seed=seed), TrajectorySettings.model_validate("tiny"),
+                           RenderSettings(width=64, height=64))
+    return root
+
+
+def test_killed_benchmark_resumes_with_only_the_unfinished_scenes(dataset, tmp_path):
+    ws, out = tmp_path / "ws", tmp_path / "out"
+    proc = evaluate(dataset, ws, out)
+    deadline = time.time() + 600
+    # Kill once the first scene's row is recorded and the second scene's lift has committed its first stage (so
+    # stages inside a scene are durable as they finish, not only when the scene does).
+    while time.time() < deadline:
+        assert proc.poll() is None, proc.communicate()
+        if len(list((ws / "results").glob("scene-*"))) == 1 and len(list((ws / "results").glob("input-*"))) == 2:
+            break
+        time.sleep(0.2)
+    os.killpg(proc.pid, signal.SIGKILL)
+    proc.wait()
+    assert not (out / "results.parquet").exists()
+
+    code, lines = finish(evaluate(dataset, ws, out))
+    assert code == 0, lines
+    rows, summary = lines[:-1], lines[-1]
+    assert [r["scene"] for r in rows] == ["scene0", "scene1", "scene2"]
+    assert [r["state"] for r in rows] == ["Cached", "Completed", "Completed"]
+    assert summary["scenes"] == 3 and summary["failed"] == 0
+    for row in rows:
+        assert row["status"] == "ok" and row["input_view"] and len(row["gt_views"]) == 2
+        assert row["scale_source"] == "depth" and row["scale"] > 0
+        for view in row["views"]:          # the best pose is kept: refinement never raises the error
+            assert view["l1"] <= view["l1_before"] + 1e-6
+        assert 10 < row["psnr"] < 60 and 0 < row["ssim"] <= 1
+    table = pq.read_table(out / "results.parquet")
+    assert table.num_rows == 3 and sorted(table.column("scene").to_pylist()) == ["scene0", "scene1", "scene2"]
+    assert summary["psnr"] == pytest.approx(sum(r["psnr"] for r in rows) / 3, abs=1e-3)
+    assert "| synthetic | 3 |" in (out / "summary.md").read_text()
+
+    # A fourth scene with a missing image: a failed row naming the file, the others cached, exit code 1.
+    write_scene_folder(dataset / "broken", SceneSettings(seed=5), TrajectorySettings.model_validate("tiny"),
+                       RenderSettings(width=64, height=64))
+    (dataset / "broken" / "images" / "0004.png").unlink()
+    code, lines = finish(evaluate(dataset, ws, out))
+    rows = {r["scene"]: r for r in lines[:-1]}
+    assert code == 1 and lines[-1]["failed"] == 1 and lines[-1]["scenes"] == 4
+    assert rows["broken"]["status"] == "failed" and "0004.png" in rows["broken"]["error"]
+    assert all(rows[f"scene{i}"]["state"] == "Cached" for i in range(3))
+    assert pq.read_table(out / "results.parquet").num_rows == 4
+
+
+def test_evaluate_refuses_bad_arguments_before_starting(dataset, tmp_path):
+    cases = [(["--dataset", "nerf", "--root", str(dataset)], "unknown dataset kind 'nerf'"),
+             (["--dataset", "synthetic", "--root", str(tmp_path / "none")], "no such folder"),
+             (["--dataset", "synthetic", "--root", str(dataset), "--scenes", "../etc"], "plain folder name"),
+             (["--dataset", "llff", "--root", str(dataset), "--scenes", "dl3dv"], "lists dl3dv scenes, not llff")]
+    for args, message in cases:
+        proc = subprocess.run([sys.executable, "-m", "flows.cli", "evaluate", *args, "--out", str(tmp_path / "o")],
+                              cwd=REPO, capture_output=True, text=True)
+        assert proc.returncode == 2 and message in proc.stderr, (args, proc.stderr)

@@ -1,0 +1,111 @@
+"""The evaluation protocol as plain functions: view choice, crops, frames, scale and test-pose refinement."""
+
+import numpy as np
+import pytest
+import torch
+
+from lift_core.cameras import axis_angle_to_rotmat, make_c2w, pixel_rays, project_points
+from lift_core.config import EvaluationSettings, RenderSettings, SceneSettings, TrajectorySettings
+from lift_core.evaluation import protocol as P
+from lift_core.evaluation.datasets import DatasetError, read_scene
+from lift_core.splatting.gaussians import from_points
+from lift_core.synthetic import default_intrinsics, make_scene, render, write_scene_folder
+
+W, H = 64, 48
+
+
+@pytest.fixture(scope="module")
+def gaussians_and_K():
+    """Dense opaque Gaussians on the surface a synthetic view sees (its true depth), input camera = identity."""
+    settings = RenderSettings(width=W, height=H, supersample=1)
+    K = default_intrinsics(settings)
+    view = render(make_scene(SceneSettings(seed=0)), np.eye(4), K, settings)
+    pts = (pixel_rays(K, W, H) * view.depth[..., None]).reshape(-1, 3)
+    keep = view.depth.reshape(-1) > 0
+    return from_points(pts[keep], view.rgb.reshape(-1, 3)[keep], initial_opacity=0.9), K
+
+
+def test_select_views_takes_the_centre_and_its_nearest():
+    centres = np.array([[0, 0, 0], [1, 0, 0], [2, 0, 0], [3, 0, 0], [4, 0, 0], [2.2, 0.1, 0]], float)
+    c2w = make_c2w(np.tile(np.eye(3), (6, 1, 1)), centres)
+    names = [f"{i}.png" for i in range(6)]
+    assert P.select_views(c2w, names, EvaluationSettings(gt_views=3)) == (2, [5, 1, 3])
+    assert P.select_views(c2w, names, EvaluationSettings(input_view="0.png", gt_views=2)) == (0, [1, 2])
+    with pytest.raises(DatasetError, match="evaluation.input_view 'x.png': not an image of the scene"):
+        P.select_views(c2w, names, EvaluationSettings(input_view="x.png"))
+    with pytest.raises(DatasetError, match="lower evaluation.gt_views"):
+        P.select_views(c2w, names, EvaluationSettings(gt_views=6))
+
+
+def test_prepared_views_keep_projections_through_crop_and_resize(tmp_path):
+    write_scene_folder(tmp_path, SceneSettings(seed=1), TrajectorySettings.model_validate("tiny"),
+                       RenderSettings(width=80, height=80))
+    scene = read_scene("synthetic", tmp_path)
+    [view] = P.prepare_views(scene, [3], 60, 40)             # crop 80x80 to 80x53, resize to 60x40
+    assert view.image.shape == (40, 60, 3) and view.depth.shape == (40, 60)
+    X = np.random.default_rng(0).uniform([-0.3, -0.2, 2.0], [0.3, 0.2, 3.0], (50, 3))
+    X = X @ scene.c2w[3][:3, :3].T + scene.c2w[3][:3, 3]
+    uv_full, _ = project_points(X, scene.c2w[3], scene.K[3])
+    uv, _ = project_points(X, view.c2w, view.K)
+    y0 = (80 - 53) // 2
+    assert np.allclose(uv, (uv_full - [0, y0]) * [60 / 80, 40 / 53], atol=1e-6)
+    assert P.fov_x_deg(view.K, 60) == pytest.approx(P.fov_x_deg(scene.K[3], 80))
+
+
+def test_dataset_cameras_in_the_reconstruction_frame_see_the_same_pixels():
+    rng = np.random.default_rng(1)
+    c2w_in = make_c2w(axis_angle_to_rotmat(rng.normal(size=3), 0.7), rng.normal(size=3))
+    c2w_gt = make_c2w(axis_angle_to_rotmat(rng.normal(size=3), 0.4), rng.normal(size=3))
+    K = np.array([[50.0, 0, 32], [0, 50.0, 24], [0, 0, 1]])
+    s = 2.5
+    X_rec = rng.uniform([-1, -1, 3], [1, 1, 5], (20, 3))
+    X_data = s * X_rec @ c2w_in[:3, :3].T + c2w_in[:3, 3]
+    uv_data, z_data = project_points(X_data, c2w_gt, K)
+    rec = P.to_reconstruction(c2w_gt, c2w_in, s)
+    uv_rec, z_rec = project_points(X_rec, rec, K)
+    assert np.allclose(uv_rec, uv_data) and np.allclose(z_rec * s, z_data)
+    assert np.allclose(P.to_dataset(rec, c2w_in, s), c2w_gt)
+
+
+def test_scale_from_depth_and_from_points(gaussians_and_K):
+    g, K = gaussians_and_K
+    bg = torch.zeros(3)
+    with torch.no_grad():
+        depth = P.render(g, torch.eye(4), K, W, H, bg).depth.numpy()
+    c2w_in = make_c2w(axis_angle_to_rotmat([0, 1, 0], 0.3), [1.0, 2.0, -1.0])
+    inp = P.EvalView("in", np.zeros((H, W, 3), np.uint8), c2w_in, K, 2.5 * depth)
+    settings = EvaluationSettings()
+    s, source = P.estimate_scale(g, K, [inp], None, settings, bg)
+    assert source == "depth" and s == pytest.approx(2.5, rel=1e-3)
+    # sparse points: the Gaussians' centres in the dataset frame (scale 1.7)
+    points = 1.7 * g.means.numpy().astype(np.float64) @ c2w_in[:3, :3].T + c2w_in[:3, 3]
+    inp.depth = None
+    s, source = P.estimate_scale(g, K, [inp], points, settings, bg)
+    assert source == "points" and s == pytest.approx(1.7, rel=0.03)
+    with pytest.raises(DatasetError, match="scale_source=depth: the scene has no depth"):
+        P.estimate_scale(g, K, [inp], points, EvaluationSettings(scale_source="depth"), bg)
+
+
+def test_pose_refinement_moves_a_perturbed_pose_towards_the_truth(gaussians_and_K):
+    g, K = gaussians_and_K
+    bg = torch.zeros(3)
+    true = make_c2w(axis_angle_to_rotmat([0, 1, 0], 0.05), [0.1, 0.0, 0.0])
+    with torch.no_grad():
+        rgb = P.render(g, torch.from_numpy(np.linalg.inv(true)).float(), K, W, H, bg).rgb.clamp(0, 1)
+    view = P.EvalView("gt", (rgb.numpy() * 255).round().astype(np.uint8), true, K)
+    start = true @ make_c2w(axis_angle_to_rotmat([1, 0.3, 0], 0.03), [0.13, 0.03, 0.02])
+    best, log = P.refine_pose(g, view, start, EvaluationSettings(refine_iterations=60), bg, 2.0)
+    assert log["l1_best"] < 0.5 * log["l1_start"]
+    # small rotations and translations trade off, so judge the pose by where it puts the scene: the reprojection
+    # error of the Gaussians' centres against the true pose
+    X = g.means.numpy().astype(np.float64)
+    uv_true, _ = project_points(X, true, K)
+
+    def pixel_error(c2w):
+        return float(np.median(np.linalg.norm(project_points(X, c2w, K)[0] - uv_true, axis=1)))
+
+    assert pixel_error(best) < 0.4 * pixel_error(start), (pixel_error(start), pixel_error(best))
+    before = P.score_view(g, view, start, bg, {})
+    after = P.score_view(g, view, best, bg, {})
+    assert after["l1"] == pytest.approx(log["l1_best"], rel=1e-4) and after["psnr"] > before["psnr"] + 3
+    assert "lpips" not in after                     # no LPIPS net asked for, none reported
