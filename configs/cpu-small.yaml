@@ -40,3 +40,5 @@ output:
   video_frames: 48
   video_fps: 16
   depth_previews: 6
+evaluation:
+  refine_iterations: 200   # test-pose refinement costs about a training iteration a step on a CPU (protocol: ~500)

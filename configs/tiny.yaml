@@ -33,3 +33,6 @@ output:
   video_frames: 8
   video_fps: 8
   depth_previews: 2
+evaluation:
+  gt_views: 2
+  refine_iterations: 20

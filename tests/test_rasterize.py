@@ -5,6 +5,7 @@ import math
 import pytest
 import torch
 
+from lift_core.splatting import rasterize as rasterize_module
 from lift_core.splatting.rasterize import RasterSettings, rasterize
 
 
@@ -41,6 +42,35 @@ def test_tile_rasterizer_matches_dense_reference_values_and_gradients(max_elemen
     for a, b in zip(dense_grads, tile_grads):
         assert a.abs().max() > 0
         assert (a - b).abs().max() <= 1e-5
+
+
+def test_saturation_pass_cuts_lists_without_changing_images_or_gradients():
+    """An opaque, crowded scene saturates after a few layers: the lists are cut there and nothing changes."""
+    params, viewmat, K = random_scene(3000, 32, seed=3)
+    params[3] = torch.full_like(params[3], 0.9)                  # opaque: transmittance saturates early
+    params[2] = params[2] * 3
+    dense, dense_grads = render_and_grads("dense", params, viewmat, K, 32)
+    lengths = {"cut": [], "full": []}
+    mode = ["cut"]
+    real_composite = rasterize_module._composite
+
+    def spy(alpha, *args):
+        lengths[mode[0]].append(alpha.shape[-1])        # the padded list length of each batch of tiles
+        return real_composite(alpha, *args)
+
+    rasterize_module._composite = spy
+    try:
+        cut, cut_grads = render_and_grads("torch", params, viewmat, K, 32, RasterSettings(saturation_pass_from=1))
+        mode[0] = "full"
+        render_and_grads("torch", params, viewmat, K, 32, RasterSettings(saturation_pass_from=0))
+    finally:
+        rasterize_module._composite = real_composite
+    assert max(lengths["cut"]) < max(lengths["full"]), lengths      # the pass shortened the longest list
+    for a, b in ((dense.rgb, cut.rgb), (dense.alpha, cut.alpha), (dense.depth, cut.depth)):
+        assert (a - b).abs().max() <= 1e-5
+    for a, b in zip(dense_grads, cut_grads):
+        assert (a - b).abs().max() <= 1e-5
+    assert (dense.alpha > 0.999).float().mean() > 0.5
 
 
 def test_gradcheck_float64():

@@ -31,10 +31,14 @@ class RasterSettings:
     tile_size: pixels per tile side (gsplat uses 16 on the GPU; on the CPU 8 wastes fewer pixel-Gaussian pairs:
         0.15 s instead of 0.32 s for the 10k-Gaussian 128x128 benchmark).
     max_elements: bound on pixels x Gaussians evaluated at once (memory ~ 40 bytes each with autograd).
+    saturation_pass_from: when a tile's list is at least this long, a first pass without gradients finds, per tile,
+        where every pixel's transmittance has fallen to 1e-4, and the lists are cut there (exact: what follows has zero
+        weight); trained, opaque scenes have long lists and saturate early. 0 turns the pass off.
     """
 
     tile_size: int = 8
     max_elements: int = 1 << 23
+    saturation_pass_from: int = 48
 
 
 @dataclass
@@ -149,6 +153,20 @@ def rasterize_dense(means, quats, scales, opacities, colors, viewmat, K, width: 
     return RenderOutput(rgb.reshape(height, width, 3), acc.reshape(height, width), depth.reshape(height, width), proj)
 
 
+def _tile_batches(per_tile: torch.Tensor, pixels: int, max_elements: int):
+    """Yield batches of tile ids in increasing list length, each under the element budget (its last tile sets the
+    padded length)."""
+    by_len = torch.argsort(per_tile)
+    lengths = per_tile[by_len].tolist()
+    i, n = 0, len(lengths)
+    while i < n:
+        j = i + 1
+        while j < n and (j - i + 1) * pixels * max(lengths[j], 1) <= max_elements:
+            j += 1
+        yield by_len[i:j]
+        i = j
+
+
 def rasterize_tiles(means, quats, scales, opacities, colors, viewmat, K, width: int, height: int,
                     background=None, settings: RasterSettings | None = None) -> RenderOutput:
     """CPU tile rasterizer: Gaussians binned to the tiles their 3-sigma box touches, sorted by depth per tile, tiles
@@ -184,43 +202,44 @@ def rasterize_tiles(means, quats, scales, opacities, colors, viewmat, K, width: 
         tile, gauss = tile[order], gauss[order]
         per_tile = torch.bincount(tile, minlength=tiles_x * tiles_y)
         offsets = torch.cumsum(per_tile, 0) - per_tile
-    rgb = torch.empty(tiles_y * tiles_x, ts * ts, 3, dtype=means.dtype)
-    acc = torch.empty(tiles_y * tiles_x, ts * ts, dtype=means.dtype)
-    depth = torch.empty(tiles_y * tiles_x, ts * ts, dtype=means.dtype)
     py, px = torch.meshgrid(torch.arange(ts, dtype=means.dtype), torch.arange(ts, dtype=means.dtype), indexing="ij")
     local_pix = torch.stack([px, py], -1).reshape(-1, 2) + 0.5
     tile_ids = torch.arange(tiles_x * tiles_y)
     origin = torch.stack([(tile_ids % tiles_x) * ts, (tile_ids // tiles_x) * ts], -1).to(means.dtype)
-    # group tiles of similar list length into batches under the element budget
-    by_len = torch.argsort(per_tile)
-    i = 0
-    n_tiles = len(by_len)
+    def gather(batch):
+        """Gaussian ids [B, L] of a batch of tiles (padded) and their opacities, 0 in the padding."""
+        slot = torch.arange(int(per_tile[batch].max()))
+        take = offsets[batch][:, None] + slot[None]
+        present = slot[None] < per_tile[batch][:, None]
+        g = gauss[take.clamp(max=max(len(gauss) - 1, 0))]
+        return g, torch.where(present, proj.opacities[g], torch.zeros_like(proj.opacities[g]))
+
+    if settings.saturation_pass_from and len(gauss) and int(per_tile.max()) >= settings.saturation_pass_from:
+        with torch.no_grad():
+            for batch in _tile_batches(per_tile, ts * ts, settings.max_elements):
+                if int(per_tile[batch].max()) == 0:
+                    continue
+                g, op = gather(batch)
+                alpha = _tile_alpha(local_pix, proj.means2d[g] - origin[batch][:, None, :], proj.conics[g], op)
+                alpha = torch.where(alpha >= ALPHA_MIN, alpha.clamp(max=ALPHA_MAX), torch.zeros_like(alpha))
+                done = (torch.cumprod(1.0 - alpha, dim=-1) <= T_MIN).all(dim=1)          # [B, L], monotone in L
+                first = torch.where(done.any(-1), done.to(torch.int8).argmax(-1), per_tile[batch])
+                per_tile[batch] = torch.minimum(per_tile[batch], first)
     rgb_parts, acc_parts, depth_parts, id_parts = [], [], [], []
-    while i < n_tiles:
-        # tiles are in increasing list length, so the batch's last tile sets its padded length
-        j = i + 1
-        while j < n_tiles and (j - i + 1) * ts * ts * max(int(per_tile[by_len[j]]), 1) <= settings.max_elements:
-            j += 1
-        batch = by_len[i:j]
-        L = int(per_tile[batch].max())
+    for batch in _tile_batches(per_tile, ts * ts, settings.max_elements):
         B = len(batch)
-        if L == 0:
+        if int(per_tile[batch].max()) == 0:
             rgb_b = background.expand(B, ts * ts, 3)
             acc_b = torch.zeros(B, ts * ts, dtype=means.dtype)
             depth_b = torch.zeros(B, ts * ts, dtype=means.dtype)
         else:
-            slot = torch.arange(L)
-            take = offsets[batch][:, None] + slot[None]                          # [B, L]
-            present = slot[None] < per_tile[batch][:, None]
-            g = gauss[take.clamp(max=max(len(gauss) - 1, 0))]
-            op = torch.where(present, proj.opacities[g], torch.zeros_like(proj.opacities[g]))
+            g, op = gather(batch)
             alpha = _tile_alpha(local_pix, proj.means2d[g] - origin[batch][:, None, :], proj.conics[g], op)
             rgb_b, acc_b, depth_b = _composite(alpha, colors[g], proj.depths[g], background)
         rgb_parts.append(rgb_b)
         acc_parts.append(acc_b)
         depth_parts.append(depth_b)
         id_parts.append(batch)
-        i = j
     ids = torch.cat(id_parts)
     inverse = torch.empty_like(ids)
     inverse[ids] = torch.arange(len(ids))
