@@ -94,7 +94,9 @@ def test_evaluate_refuses_bad_arguments_before_starting(dataset, tmp_path):
     cases = [(["--dataset", "nerf", "--root", str(dataset)], "unknown dataset kind 'nerf'"),
              (["--dataset", "synthetic", "--root", str(tmp_path / "none")], "no such folder"),
              (["--dataset", "synthetic", "--root", str(dataset), "--scenes", "../etc"], "plain folder name"),
-             (["--dataset", "llff", "--root", str(dataset), "--scenes", "dl3dv"], "lists dl3dv scenes, not llff")]
+             (["--dataset", "llff", "--root", str(dataset), "--scenes", "dl3dv"], "lists dl3dv scenes, not llff"),
+             (["--dataset", "synthetic", "--root", str(dataset), "--dask", "tcp://127.0.0.1:1"],
+              "--dask needs prefect-dask")]
     for args, message in cases:
         proc = subprocess.run([sys.executable, "-m", "flows.cli", "evaluate", *args, "--out", str(tmp_path / "o")],
                               cwd=REPO, capture_output=True, text=True)

@@ -3,6 +3,7 @@
 import json
 
 import numpy as np
+import pytest
 
 from flows.cli import main
 from lift_core.evaluation.colmap import read_colmap_text
@@ -55,3 +56,19 @@ def test_doctor_reports_backends_and_missing_checkpoints(tmp_path, capsys):
 
     if not torch.cuda.is_available():
         assert rows["rasterizer:gsplat"]["ok"] is False and "needs CUDA" in rows["rasterizer:gsplat"]["why"]
+
+
+def test_scene_lists_resolve_names_files_and_presets(tmp_path):
+    from flows.cli import UsageError, scene_list
+
+    assert scene_list(None, "llff") is None
+    assert scene_list("fern, room", "llff") == ["fern", "room"]
+    assert scene_list("llff", "llff") == ["fern", "flower", "fortress", "horns", "leaves", "orchids", "room", "trex"]
+    assert scene_list("dl3dv", "dl3dv") is None                    # an empty list: every scene in the root
+    custom = tmp_path / "mine.yaml"
+    custom.write_text("dataset: colmap\nscenes: [a, b]\n")
+    assert scene_list(str(custom), "colmap") == ["a", "b"]
+    with pytest.raises(UsageError, match="lists colmap scenes, not tnt"):
+        scene_list(str(custom), "tnt")
+    with pytest.raises(UsageError, match="no such scene-list file"):
+        scene_list(str(tmp_path / "none.yaml"), "colmap")
