@@ -18,11 +18,11 @@ from prefect import flow, task
 from prefect.artifacts import create_markdown_artifact, create_table_artifact
 from prefect.task_runners import ThreadPoolTaskRunner
 from prefect.transactions import CommitMode, transaction
-from pydantic import BaseModel, Field
+from pydantic import Field
 
 import lift_core
-from flows.lift import LiftOptions, lift
-from lift_core.config import LiftConfig, load_config, with_overrides
+from flows.lift import LiftOptions, RunOptions, lift
+from lift_core.config import LiftConfig, with_overrides
 from lift_core.evaluation.datasets import DatasetError, read_scene, scene_folders
 from lift_core.evaluation.results import summarize, to_markdown, write_parquet
 from tasks.evaluation import SCENE, prepare_views, score_scene
@@ -32,19 +32,11 @@ from tasks.workspace import StageRef, Workspace
 MAX_WORKERS = 16
 
 
-class EvaluateOptions(BaseModel):
-    """Options of an evaluation besides the dataset (the deployment's parameters)."""
+class EvaluateOptions(RunOptions):
+    """Options of an evaluation besides the dataset (the deployment's parameters); the config's `evaluation`
+    section is the protocol."""
 
-    config: str = Field(default="cpu-small", description="a preset in configs/ or a YAML file (its `evaluation` "
-                        "section is the protocol)")
-    set: list[str] = Field(default_factory=list, description="overrides, key.path=value (YAML values)")
-    workspace: str | None = Field(default=None, description="workspace folder shared by the lifts (default "
-                                  "$LIFT3D_WORKSPACE or ~/.cache/lift3d)")
     out: str | None = Field(default=None, description="results folder (default <workspace>/benchmarks)")
-
-
-def resolve(options: EvaluateOptions) -> LiftConfig:
-    return with_overrides(load_config(options.config), options.set)
 
 
 def results_dir(options: EvaluateOptions, ws: Workspace) -> Path:
@@ -63,7 +55,7 @@ def _versions() -> dict:
 def evaluate_scene(dataset: str, folder: str, options: EvaluateOptions = EvaluateOptions()) -> dict:
     """Evaluate one scene folder of `dataset`; return its row (metrics before and after refinement, per view too)."""
     started = time.perf_counter()
-    config = resolve(options)
+    config = options.resolve()
     ws = Workspace.open(options.workspace)
     scene = read_scene(dataset, folder, min_width=config.input.width)
     views = in_workspace(prepare_views, ws)(ws, dataset, str(Path(folder).resolve()), scene.digest(), config)
@@ -119,7 +111,7 @@ def benchmark(dataset: str, root: str, scenes: list[str] | None = None,
     if not 1 <= workers <= MAX_WORKERS:
         raise ValueError(f"workers={workers}: must be between 1 and {MAX_WORKERS}")
     started = time.perf_counter()
-    config = resolve(options)
+    config = options.resolve()
     ws = Workspace.open(options.workspace)
     out = results_dir(options, ws)
     options = options.model_copy(update={"workspace": ws.root, "out": str(out)})

@@ -37,18 +37,23 @@ from tasks.stages import (
 from tasks.workspace import StageRef, Workspace
 
 
-class LiftOptions(BaseModel):
-    """Options of a lift besides the image (the deployment's parameters)."""
+class RunOptions(BaseModel):
+    """What every flow's options share: the config and its overrides, the workspace, an output folder."""
 
     config: str = Field(default="cpu-small", description="a preset in configs/ or a YAML file")
     set: list[str] = Field(default_factory=list, description="overrides, key.path=value (YAML values)")
     workspace: str | None = Field(default=None, description="workspace folder (default $LIFT3D_WORKSPACE or "
                                   "~/.cache/lift3d); runs sharing one reuse each other's finished stages")
+
+    def resolve(self) -> LiftConfig:
+        """The config with the overrides applied."""
+        return with_overrides(load_config(self.config), self.set)
+
+
+class LiftOptions(RunOptions):
+    """Options of a lift besides the image (the deployment's parameters)."""
+
     out: str | None = Field(default=None, description="run folder (default <workspace>/runs/<image stem>-<digest>)")
-
-
-def resolve_config(options: LiftOptions) -> LiftConfig:
-    return with_overrides(load_config(options.config), options.set)
 
 
 def run_folder(options: LiftOptions, ws: Workspace, image: str, digest: str) -> Path:
@@ -102,7 +107,7 @@ def generate_clips(log: StageLog, ws: Workspace, image: StageRef, plan: Plan, co
 def lift(image: str, options: LiftOptions = LiftOptions()) -> dict:
     """Lift one image; return the run report (also written to <run folder>/report.json and report.md)."""
     started = time.perf_counter()
-    config = resolve_config(options)
+    config = options.resolve()
     _, digest = read_input_image(image, config.input.min_side, config.input.max_side)
     ws = Workspace.open(options.workspace)
     out = run_folder(options, ws, image, digest)
