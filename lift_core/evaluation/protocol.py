@@ -28,8 +28,8 @@ from lift_core.config import EvaluationSettings
 from lift_core.evaluation.datasets import DatasetError, DatasetScene
 from lift_core.evaluation.metrics import LPIPS, psnr, ssim
 from lift_core.images import fit_crop, fit_to_size
-from lift_core.splatting.gaussians import Gaussians, sh_to_rgb
-from lift_core.splatting.rasterize import rasterize
+from lift_core.splatting.gaussians import Gaussians
+from lift_core.splatting.trainer import render_pose
 
 MIN_SCALE_SAMPLES = 20
 
@@ -93,13 +93,11 @@ def fov_x_deg(K: np.ndarray, width: int) -> float:
 
 def render(g: Gaussians, w2c: torch.Tensor, K: np.ndarray, width: int, height: int, background: torch.Tensor,
            centre: torch.Tensor | None = None):
-    """Render canonical Gaussians with world-to-camera `w2c` [4, 4] (may require grad); view-dependent colour from
-    camera centre `centre` (default: the centre of w2c, detached)."""
+    """Render canonical Gaussians with world-to-camera `w2c` [4, 4] (may require grad) and K [3, 3] (numpy);
+    view-dependent colour from camera centre `centre` (default: the centre of w2c, detached)."""
     if centre is None:
         centre = -w2c[:3, :3].detach().T @ w2c[:3, 3].detach()
-    colors = sh_to_rgb(g.sh, g.means - centre, g.sh_degree)
-    return rasterize(g.means, g.quats, torch.exp(g.log_scales), torch.sigmoid(g.opacity_logits), colors, w2c,
-                     torch.from_numpy(np.asarray(K)).float(), width, height, background)
+    return render_pose(g, w2c, torch.from_numpy(np.asarray(K)).float(), width, height, background, centre)
 
 
 def _tensor(a: np.ndarray) -> torch.Tensor:

@@ -37,18 +37,24 @@ class TrainView:
     is_input: bool = False
 
 
-def render_view(g: Gaussians, view: TrainView, background: torch.Tensor, offsets: dict | None = None):
-    """Render Gaussians (optionally offset by the distortion field) into a view; returns the rasterizer output."""
+def render_pose(g: Gaussians, w2c: torch.Tensor, K: torch.Tensor, width: int, height: int,
+                background: torch.Tensor, centre: torch.Tensor, offsets: dict | None = None):
+    """Render Gaussians (optionally offset by the distortion field) with world-to-camera `w2c` [4, 4] (it may require
+    grad: the test-pose refinement optimises it); view-dependent colour as seen from camera centre `centre`."""
     means, quats, log_scales = g.means, g.quats, g.log_scales
     if offsets is not None:
         means = means + offsets["position"]
         quats = quats + offsets["rotation"]
         log_scales = log_scales + offsets["log_scale"]
-    w2c = torch.linalg.inv(view.c2w)
-    colors = sh_to_rgb(g.sh, means - view.c2w[:3, 3], g.sh_degree)
+    colors = sh_to_rgb(g.sh, means - centre, g.sh_degree)
+    return rasterize(means, quats, torch.exp(log_scales), torch.sigmoid(g.opacity_logits), colors, w2c, K, width,
+                     height, background)
+
+
+def render_view(g: Gaussians, view: TrainView, background: torch.Tensor, offsets: dict | None = None):
+    """Render Gaussians (optionally offset by the distortion field) into a view; returns the rasterizer output."""
     H, W = view.image.shape[:2]
-    return rasterize(means, quats, torch.exp(log_scales), torch.sigmoid(g.opacity_logits), colors, w2c, view.K, W, H,
-                     background)
+    return render_pose(g, torch.linalg.inv(view.c2w), view.K, W, H, background, view.c2w[:3, 3], offsets)
 
 
 def scene_extent(centres: np.ndarray, floor: float = 0.0) -> float:
