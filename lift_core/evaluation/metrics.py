@@ -140,3 +140,18 @@ class LPIPS(torch.nn.Module):
         for lin, a, b in zip(self.lins, *feats):
             total = total + torch.einsum("bchw,c->bhw", (a - b) ** 2, lin.to(a.dtype)).mean((1, 2))
         return total
+
+
+def lpips_models(nets) -> dict[str, LPIPS | None]:
+    """LPIPS models by net name ("alex", "vgg"); None where the weights are not installed."""
+    return {net: LPIPS(net) if LPIPS.available(net) else None for net in nets}
+
+
+def image_scores(pred: torch.Tensor, target: torch.Tensor, lpips: dict[str, LPIPS | None]) -> dict:
+    """PSNR, SSIM, mean L1 and LPIPS per net (`lpips` for AlexNet, `lpips_<net>` otherwise; None when the net's weights
+    are not installed) of one image [H, W, 3] in [0, 1] against its target."""
+    with torch.no_grad():
+        row = {"psnr": psnr(pred, target), "ssim": float(ssim(pred, target)), "l1": float((pred - target).abs().mean())}
+        for net, model in lpips.items():
+            row["lpips" if net == "alex" else f"lpips_{net}"] = None if model is None else float(model(pred, target))
+    return row

@@ -26,7 +26,7 @@ import torch
 from lift_core.cameras import c2w_to_w2c, project_points, rotation_angle_deg, scale_intrinsics
 from lift_core.config import EvaluationSettings
 from lift_core.evaluation.datasets import DatasetError, DatasetScene
-from lift_core.evaluation.metrics import LPIPS, psnr, ssim
+from lift_core.evaluation.metrics import LPIPS, image_scores, lpips_models
 from lift_core.images import fit_crop, fit_to_size
 from lift_core.splatting.gaussians import Gaussians
 from lift_core.splatting.trainer import render_pose
@@ -226,23 +226,14 @@ def refine_pose(g: Gaussians, view: EvalView, c2w_rec: np.ndarray, settings: Eva
 
 # --- scores ---------------------------------------------------------------------------------------------------------
 
-def lpips_models(nets) -> dict[str, LPIPS | None]:
-    """LPIPS models by net name ("alex", "vgg"); None where the weights are not installed."""
-    return {net: LPIPS(net) if LPIPS.available(net) else None for net in nets}
-
-
 def score_view(g: Gaussians, view: EvalView, c2w_rec: np.ndarray, background: torch.Tensor,
                lpips: dict[str, LPIPS | None]) -> dict:
-    """PSNR, SSIM, LPIPS per net (None when unavailable) and mean L1 of the Gaussians rendered at c2w_rec."""
+    """`image_scores` (PSNR, SSIM, mean L1, LPIPS per net) of the Gaussians rendered at c2w_rec."""
     H, W = view.image.shape[:2]
     target = torch.from_numpy(view.image).float() / 255.0
     with torch.no_grad():
         rgb = render(g, _tensor(c2w_to_w2c(c2w_rec)), view.K, W, H, background).rgb.clamp(0, 1)
-        row = {"psnr": psnr(rgb, target), "ssim": float(ssim(rgb, target)), "l1": float((rgb - target).abs().mean())}
-        for net, model in lpips.items():
-            key = "lpips" if net == "alex" else f"lpips_{net}"
-            row[key] = None if model is None else float(model(rgb, target))
-    return row
+    return image_scores(rgb, target, lpips)
 
 
 def evaluate_views(g: Gaussians, K_rec: np.ndarray, views: list[EvalView], points: np.ndarray | None,
@@ -265,9 +256,9 @@ def evaluate_views(g: Gaussians, K_rec: np.ndarray, views: list[EvalView], point
                          "rotation_change_deg": float(rotation_angle_deg(refined[:3, :3], start[:3, :3])),
                          "translation_change": float(moved),
                          "c2w_refined": to_dataset(refined, views[0].c2w, scale).tolist()})
-    keys = [k for k, v in per_view[0].items() if isinstance(v, float) or v is None]
+    scored = [k for k, v in per_view[0].items() if (isinstance(v, float) or v is None) and not k.endswith("_change")]
     means = {k: None if any(r[k] is None for r in per_view) else float(np.mean([r[k] for r in per_view]))
-             for k in keys if not k.endswith("_change") and k != "best_step"}
+             for k in scored}
     return {**means, "scale": scale, "scale_source": source, "input_view": views[0].name,
             "gt_views": [v.name for v in views[1:]],
             "refined_lower": sum(r["l1"] < r["l1_before"] for r in per_view), "views": per_view}

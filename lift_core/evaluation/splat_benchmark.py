@@ -22,7 +22,7 @@ import torch
 from lift_core.alignment import merge_point_cloud
 from lift_core.cameras import scale_intrinsics
 from lift_core.config import DistortionSettings, RenderSettings, SceneSettings, TrainingSettings, TrajectorySettings
-from lift_core.evaluation.metrics import LPIPS, psnr, ssim
+from lift_core.evaluation.metrics import image_scores, lpips_models
 from lift_core.evaluation.registration import GroundTruthScene
 from lift_core.matching.flow import FlowMatcher
 from lift_core.splatting.gaussians import from_points
@@ -58,14 +58,11 @@ def to_view(scene: GroundTruthScene, v: int) -> TrainView:
 def score_views(gaussians, views: list[TrainView], background: torch.Tensor) -> dict:
     """PSNR, SSIM and LPIPS (AlexNet; None when its weights are not installed) of the Gaussians on `views`, means over
     the views (no distortion offsets)."""
-    lpips = LPIPS("alex") if LPIPS.available("alex") else None
+    lpips = lpips_models(("alex",))
     with torch.no_grad():
-        outs = [render_view(gaussians, v, background).rgb.clamp(0, 1) for v in views]
-        row = {"psnr": float(np.mean([psnr(o, v.image) for o, v in zip(outs, views)])),
-               "ssim": float(np.mean([float(ssim(o, v.image)) for o, v in zip(outs, views)])), "lpips": None}
-        if lpips is not None:
-            row["lpips"] = float(np.mean([float(lpips(o, v.image)) for o, v in zip(outs, views)]))
-    return row
+        scores = [image_scores(render_view(gaussians, v, background).rgb.clamp(0, 1), v.image, lpips) for v in views]
+    return {key: None if scores[0][key] is None else float(np.mean([s[key] for s in scores]))
+            for key in ("psnr", "ssim", "lpips")}
 
 
 def splat_benchmark(scene: GroundTruthScene, test: list[int], settings: TrainingSettings,
