@@ -101,6 +101,27 @@ def test_single_gaussian_matches_the_analytic_splat():
     assert int(out.info.radii[0]) == math.ceil(3 * math.sqrt(var))
 
 
+def test_projection_clamps_the_jacobian_outside_the_view_as_gsplat():
+    f, W = 10.0, 9
+    K = torch.tensor([[f, 0, 4.5], [0, f, 4.5], [0, 0, 1]], dtype=torch.float64)
+    quat, scale = torch.tensor([[1.0, 0, 0, 0]], dtype=torch.float64), torch.full((1, 3), 0.5, dtype=torch.float64)
+    # x/z = 0.9 lies beyond the limit (W - cx) / f + 0.3 * W / (2 f) = 0.585: the Jacobian is taken at 0.585
+    x, z = 0.9, 1.0
+    proj = rasterize_module.project(torch.tensor([[x, 0.0, z]], dtype=torch.float64), quat, scale,
+                                    torch.tensor([0.5], dtype=torch.float64), torch.eye(4, dtype=torch.float64), K, W, W)
+    J = torch.tensor([[f / z, 0, -f * 0.585 / z], [0, f / z, 0]], dtype=torch.float64)
+    cov = J @ (torch.eye(3, dtype=torch.float64) * 0.25) @ J.T + torch.eye(2, dtype=torch.float64) * 0.3
+    assert proj.conics[0].tolist() == pytest.approx(torch.linalg.inv(cov)[[0, 0, 1], [0, 1, 1]].tolist())
+    assert proj.means2d[0].tolist() == pytest.approx([f * x / z + 4.5, 4.5])      # the mean is not clamped
+    # Close to the camera plane and far to the side, the unclamped Jacobian (-f x / z^2 = -2000) would spread the
+    # Gaussian over the whole image; clamped it stays off screen and is culled.
+    out = rasterize(torch.tensor([[2.0, 0.0, 0.1]], dtype=torch.float64), quat, scale,
+                    torch.tensor([0.9], dtype=torch.float64), torch.ones(1, 3, dtype=torch.float64),
+                    torch.eye(4, dtype=torch.float64), K, W, W, torch.zeros(3, dtype=torch.float64))
+    assert int(out.info.radii[0]) == 0
+    assert out.alpha.abs().max().item() == 0.0
+
+
 def test_bench_raster_prints_the_agreed_keys(capsys):
     import json
 

@@ -3,7 +3,8 @@ brute-force dense reference that the tests hold it against.
 
 Conventions (as gsplat's `rasterization`): means [N, 3] world, quats [N, 4] (w, x, y, z, need not be unit), scales
 [N, 3] linear, opacities [N] in (0, 1), colors [N, 3], viewmat [4, 4] world-to-camera with OpenCV axes, K [3, 3], pixel
-centres at +0.5, a 0.3-pixel low-pass added to every 2-D covariance. Compositing front to back in camera z order with
+centres at +0.5, the projection's Jacobian evaluated at x/z, y/z clamped to 1.3 x the field of view, a 0.3-pixel
+low-pass added to every 2-D covariance. Compositing front to back in camera z order with
 gsplat's alpha rules: alpha = min(0.999, opacity * exp(-0.5 d^T conic d)); a Gaussian with alpha < 1/255 is skipped;
 compositing stops before the Gaussian that would bring the transmittance to 1e-4 or below. Depth is the expected
 z-depth (sum of z * weight / alpha). Gradients come from autograd.
@@ -73,11 +74,17 @@ def project(means, quats, scales, opacities, viewmat, K, width: int, height: int
     M = R * scales[:, None, :]                                   # R S
     cov_world = M @ M.transpose(1, 2)
     cov_cam = R_w2c @ cov_world @ R_w2c.T
+    # gsplat's Jacobian clamp: x/z and y/z limited to the image plus 30 % of the half field of view on each side, so
+    # a Gaussian close to the camera plane but far outside the view does not blow up to cover the image.
+    lim_x = 0.3 * 0.5 * width / fx
+    lim_y = 0.3 * 0.5 * height / fy
+    tx = torch.minimum(torch.maximum(x / zs, -(cx / fx + lim_x)), (width - cx) / fx + lim_x)
+    ty = torch.minimum(torch.maximum(y / zs, -(cy / fy + lim_y)), (height - cy) / fy + lim_y)
     J = torch.zeros(len(means), 2, 3, dtype=means.dtype)
     J[:, 0, 0] = fx / zs
-    J[:, 0, 2] = -fx * x / zs**2
+    J[:, 0, 2] = -fx * tx / zs
     J[:, 1, 1] = fy / zs
-    J[:, 1, 2] = -fy * y / zs**2
+    J[:, 1, 2] = -fy * ty / zs
     cov2d = J @ cov_cam @ J.transpose(1, 2)
     a = cov2d[:, 0, 0] + EPS_2D
     b = cov2d[:, 0, 1]
