@@ -6,8 +6,9 @@ import numpy as np
 import torch
 
 from lift_core.config import RenderSettings, SceneSettings, TrainingSettings
+from lift_core.evaluation.metrics import psnr
 from lift_core.splatting.gaussians import from_points
-from lift_core.splatting.trainer import Trainer, TrainView
+from lift_core.splatting.trainer import Trainer, TrainView, render_view
 from lift_core.synthetic import default_intrinsics, make_scene, render
 
 RS = RenderSettings(width=32, height=32, supersample=1)
@@ -38,6 +39,25 @@ def test_training_reduces_the_error_and_returns_canonical_gaussians(tmp_path):
     assert trainer.step == 50 and log["eval"][-1]["psnr"] > start + 3
     assert not any(p.requires_grad for p in (result.means, result.sh))
     assert log["nan_skips"] == 0 and [g["count"] for g in log["gaussians"]][-1] == len(result)
+
+
+def test_scores_and_the_returned_model_come_before_densification():
+    gaussians, view = tiny_problem()
+    settings = SETTINGS.model_copy(update={
+        "vanilla_iterations": 100, "distortion_iterations": 0, "use_distortion_field": False, "eval_every": 50,
+        "densification": SETTINGS.densification.model_copy(update={"start": 50, "stop": 100, "every": 50,
+                                                                   "grad_threshold": 1e-12})})
+    trainer = Trainer(gaussians, [view], settings, scene_extent=4.0, eval_views=[view])
+    initial = len(trainer.g)
+    result, log = trainer.train()
+    counts = {g["step"]: g["count"] for g in log["gaussians"]}
+    # step 50 densifies (every Gaussian passes the threshold), after it was logged and scored
+    assert counts[50] == initial and counts[100] > initial
+    # the last step does not densify: the model returned is the one scored at step 100
+    assert len(result) == counts[100]
+    with torch.no_grad():
+        assert psnr(render_view(result, view, trainer.background).rgb.clamp(0, 1), view.image) == \
+            log["eval"][-1]["psnr"]
 
 
 def test_one_axis_stamp_ablation_orders_the_views_along_t_i_and_trains():

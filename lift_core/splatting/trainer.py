@@ -243,10 +243,8 @@ class Trainer:
         while self.step < total:
             terms = self._iteration()
             self.step += 1
-            with torch.no_grad():
-                self._densify()
-                if self.step % s.sh_up_every == 0 and self.g.sh_degree < s.sh_degree:
-                    self.g.sh_degree += 1
+            # Logged and evaluated before densifying (as 3DGS does): fresh clones double their parent's opacity until
+            # the next steps adapt them, so a score taken just after would understate the model.
             if self.step % 50 == 0 or self.step == total:
                 self.log["loss"].append({"step": self.step, **terms})
                 self.log["gaussians"].append({"step": self.step, "count": len(self.g)})
@@ -255,11 +253,16 @@ class Trainer:
                                          **self.evaluate()})
             if self.progress is not None:
                 self.progress(self.step, total, terms)
+            if max_seconds is not None and time.perf_counter() - self.started > max_seconds:
+                self.log["stopped_early_at"] = self.step     # before densifying: the model returned is a settled one
+                break
+            with torch.no_grad():
+                if self.step < total:          # densifying after the last step would return unsettled clones
+                    self._densify()
+                if self.step % s.sh_up_every == 0 and self.g.sh_degree < s.sh_degree:
+                    self.g.sh_degree += 1
             if self.step % s.checkpoint_every == 0:
                 self.save()
-            if max_seconds is not None and time.perf_counter() - self.started > max_seconds:
-                self.log["stopped_early_at"] = self.step
-                break
         self.save()
         canonical = Gaussians(*(getattr(self.g, n).detach().clone() for n in PARAMS), sh_degree=self.g.sh_degree)
         return canonical, self.log
