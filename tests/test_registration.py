@@ -2,11 +2,16 @@
 
 import json
 
+import cv2
+import numpy as np
 import pytest
 
 from flows.cli import main
-from lift_core.config import AlignmentSettings, MatchingSettings, TrajectorySettings
+from lift_core.config import AlignmentSettings, MatchingSettings, RenderSettings, SceneSettings, TrajectorySettings
 from lift_core.evaluation.registration import colmap_source, run_registration_benchmark, synthetic_source
+from lift_core.matching.base import MatchingError
+from lift_core.matching.flow import FlowMatcher
+from lift_core.synthetic import default_intrinsics, make_scene, render
 
 
 def test_fountain_chain_registration_is_within_a_degree(fountain):
@@ -42,3 +47,24 @@ def test_bench_registration_needs_exactly_one_source(capsys, tmp_path):
     assert "exactly one scene source" in capsys.readouterr().err
     assert main(["bench", "registration", "--colmap", str(tmp_path / "nope"), "--json"]) == 2
     assert "no such folder" in capsys.readouterr().err
+
+
+def test_flow_matcher_with_known_cameras_triangulates_at_metric_scale():
+    settings = RenderSettings(width=128, height=128, supersample=2)
+    scene = make_scene(SceneSettings(seed=1))
+    K = default_intrinsics(settings)
+    c2w = np.stack([np.eye(4), np.eye(4)])
+    c2w[1, :3, 3] = [0.4, 0.0, 0.0]
+    views = [render(scene, c, K, settings) for c in c2w]
+    images = np.stack([v.rgb for v in views])
+    matcher = FlowMatcher(64, 128)
+    pm = matcher.match(images, [(0, 1)], K=K, w2c=np.linalg.inv(c2w))[0]
+    true = cv2.resize(views[0].depth, (64, 64), interpolation=cv2.INTER_NEAREST)
+    good = pm.conf_i > 0.3
+    assert good.mean() > 0.5 and matcher.log["focal_source"] == "known cameras"
+    assert np.median(np.abs(pm.pts_i[..., 2][good] / true[good] - 1)) < 0.02
+    # without cameras the pair's baseline is one unit: the same geometry at 1 / 0.4 the scale
+    unit = FlowMatcher(64, 128, focal_prior_px=float(K[0, 0])).match(images, [(0, 1)])[0]
+    assert np.median(unit.pts_i[..., 2][good] * 0.4 / true[good]) == pytest.approx(1.0, abs=0.05)
+    with pytest.raises(MatchingError, match="both K and w2c"):
+        matcher.match(images, [(0, 1)], K=K)

@@ -1,8 +1,7 @@
 """Splatting benchmarks.
 
 - Real photographs: train on a COLMAP scene's views with their true cameras, score held-out views. Initial points are
-  triangulated by the flow matcher on consecutive training views with the true cameras (each pair's unit baseline
-  scaled to the true one).
+  triangulated by the flow matcher on consecutive training views with the true cameras.
 - The paper's ablation on synthetic ground truth (`synthetic_ablation`): a synthetic scene's views along a plan, the
   training frames corrupted by the oracle's LVDM-like displacement (growing with the stamp distance, zero at the input
   view), every `holdout`-th view held out and scored CLEAN, so a model that learns the distortions into its canonical
@@ -30,24 +29,19 @@ from lift_core.splatting.trainer import Trainer, TrainView, render_view, scene_e
 
 
 def triangulated_points(scene: GroundTruthScene, views: list[int], pointmap_size: int = 96):
-    """Points [M, 3] and colours [M, 3] uint8 from flow between consecutive `views`, placed with the true cameras."""
-    matcher = FlowMatcher(pointmap_size, max(scene.images.shape[1:3]), focal_prior_px=float(scene.K[0, 0]))
+    """Points [M, 3] and colours [M, 3] uint8 triangulated from flow between consecutive `views` with the true
+    cameras (metric, in the scene's frame)."""
+    matcher = FlowMatcher(pointmap_size, max(scene.images.shape[1:3]))
     pairs = list(zip(views[:-1], views[1:]))
-    pms = matcher.match(scene.images, pairs)
+    pms = matcher.match(scene.images, pairs, K=scene.K, w2c=np.linalg.inv(scene.c2w))
     h, w = pms[0].conf_i.shape
     H, W = scene.images.shape[1:3]
     K_pm = scale_intrinsics(scene.K, (W, H), (w, h))
-    depth, conf, c2w, images = [], [], [], []
-    for (i, j), pm in zip(pairs, pms):
-        baseline = np.linalg.norm(scene.c2w[j, :3, 3] - scene.c2w[i, :3, 3])
-        depth.append(pm.pts_i[..., 2] * baseline)
-        conf.append(pm.conf_i)
-        c2w.append(scene.c2w[i])
-        images.append(scene.images[i])
-    depth = np.stack(depth)
+    depth = np.stack([pm.pts_i[..., 2] for pm in pms]).astype(np.float32)
+    index = [i for i, _ in pairs]
     valid = depth[depth > 0]
-    return merge_point_cloud(np.stack(images), np.stack(c2w), K_pm, depth.astype(np.float32), np.stack(conf), 0.3,
-                             0.005 * float(np.median(valid)))
+    return merge_point_cloud(scene.images[index], scene.c2w[index], K_pm, depth, np.stack([pm.conf_i for pm in pms]),
+                             0.3, 0.005 * float(np.median(valid)))
 
 
 def to_view(scene: GroundTruthScene, v: int) -> TrainView:

@@ -18,7 +18,7 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
-from lift_core.cameras import intrinsics
+from lift_core.cameras import intrinsics, scale_intrinsics
 from lift_core.matching.base import MatchingError, PairPointmaps
 
 
@@ -199,7 +199,13 @@ class FlowMatcher:
         err_bwd = np.linalg.norm(bwd + _sample(fwd, grid + bwd), axis=-1)
         return _PairFlow(fwd, bwd, err_fwd, err_bwd, F, inliers)
 
-    def match(self, images: np.ndarray, pairs: Sequence[tuple[int, int]]) -> list[PairPointmaps]:
+    def match(self, images: np.ndarray, pairs: Sequence[tuple[int, int]], K: np.ndarray | None = None,
+              w2c: np.ndarray | None = None) -> list[PairPointmaps]:
+        """Match `pairs` of `images` (see the Matcher protocol). With known cameras (K [3, 3] at the images' size and
+        world-to-camera w2c [N, 4, 4], both or neither), each pair's geometry is the true relative pose and the
+        pointmaps are at the cameras' metric scale; otherwise the essential matrix gives it at unit baseline."""
+        if (K is None) != (w2c is None):
+            raise MatchingError("known cameras need both K and w2c (or neither)")
         small = [_resize_longest(im, self.image_size) for im in images]
         H, W = small[0].shape[:2]
         scale_to_small = W / images.shape[2]
@@ -215,7 +221,9 @@ class FlowMatcher:
         dis.setVariationalRefinementIterations(10)
         flows = [self._flows(gray[i], gray[j], sift, dis) for i, j in pairs]
 
-        if self.focal_prior_px is not None:
+        if K is not None:
+            focal, source = float(K[0, 0]) * scale_to_small, "known cameras"
+        elif self.focal_prior_px is not None:
             focal, source = self.focal_prior_px * scale_to_small, "prior"
         else:
             usable = [(f.F, float(f.inliers)) for f in flows if f.F is not None]
@@ -223,7 +231,8 @@ class FlowMatcher:
             source = "self-calibrated"
             if focal is None:
                 focal, source = 0.5 * W / np.tan(np.radians(30.0)), "default 60 deg field of view (unobservable)"
-        K = intrinsics(focal, focal, W / 2, H / 2)
+        K_small = intrinsics(focal, focal, W / 2, H / 2) if K is None else scale_intrinsics(
+            np.asarray(K, np.float64), images.shape[2:0:-1], (W, H))
         self.log = {"focal_px_input": focal / scale_to_small, "focal_source": source}
 
         pm_scale = self.pointmap_size / max(W, H)
@@ -232,15 +241,21 @@ class FlowMatcher:
         pm_grid = (_pixel_grid(w, h) / np.array([w / W, h / H], np.float32)).astype(np.float32)
         out = []
         for (i, j), fl in zip(pairs, flows):
-            p_i = grid_small[fl.err_fwd < 0.5][::7]
-            p_j = (grid_small + fl.fwd)[fl.err_fwd < 0.5][::7]
-            if len(p_i) < 16:
-                raise MatchingError(f"pair ({i}, {j}): too few consistent flow matches ({len(p_i)}); frames too different")
-            R, t = _relative_pose(p_i.astype(np.float64), p_j.astype(np.float64), K)
-            if R is None:
-                raise MatchingError(f"pair ({i}, {j}): no essential matrix found; is there camera motion with parallax?")
-            t = t[:, 0]
-            Kinv = np.linalg.inv(K)
+            if w2c is not None:
+                R = w2c[j, :3, :3] @ w2c[i, :3, :3].T            # x_j = R x_i + t in camera coordinates
+                t = w2c[j, :3, 3] - R @ w2c[i, :3, 3]
+            else:
+                p_i = grid_small[fl.err_fwd < 0.5][::7]
+                p_j = (grid_small + fl.fwd)[fl.err_fwd < 0.5][::7]
+                if len(p_i) < 16:
+                    raise MatchingError(f"pair ({i}, {j}): too few consistent flow matches ({len(p_i)}); frames too "
+                                        "different")
+                R, t = _relative_pose(p_i.astype(np.float64), p_j.astype(np.float64), K_small)
+                if R is None:
+                    raise MatchingError(f"pair ({i}, {j}): no essential matrix found; is there camera motion with "
+                                        "parallax?")
+                t = t[:, 0]
+            Kinv = np.linalg.inv(K_small)
             F = Kinv.T @ (np.array([[0, -t[2], t[1]], [t[2], 0, -t[0]], [-t[1], t[0], 0]]) @ R) @ Kinv
             maps = []
             for grid_pts, flow, err, forward in ((pm_grid, fl.fwd, fl.err_fwd, True), (pm_grid, fl.bwd, fl.err_bwd, False)):
@@ -248,7 +263,7 @@ class FlowMatcher:
                 e_fb = _sample(err[..., None], grid_pts)
                 e_fb = e_fb[..., 0] if e_fb.ndim == 3 else e_fb
                 x_i, x_j = (grid_pts, other) if forward else (other, grid_pts)
-                X, angle, ok = _triangulate(x_i.astype(np.float64), x_j.astype(np.float64), K, R, t)
+                X, angle, ok = _triangulate(x_i.astype(np.float64), x_j.astype(np.float64), K_small, R, t)
                 epi = _sampson(x_i.astype(np.float64), x_j.astype(np.float64), F)
                 inside = (other[..., 0] >= 0) & (other[..., 0] <= W) & (other[..., 1] >= 0) & (other[..., 1] <= H)
                 conf = (np.exp(-(e_fb / 0.5) ** 2) * np.exp(-(epi / 1.0) ** 2)
