@@ -292,6 +292,8 @@ class TrainingSettings(Settings):
     vanilla_iterations: int = Field(default=3000, ge=0, description="stage 1: canonical Gaussians only")
     distortion_iterations: int = Field(default=14000, ge=0, description="stage 2: with the distortion field")
     lr_means: float = Field(default=1.6e-4, gt=0, description="times the scene extent (3DGS)")
+    lr_means_final: float = Field(default=1.6e-6, gt=0, description="position learning rate at the last iteration "
+                                  "(times the scene extent): decayed exponentially from lr_means, as 3DGS does")
     lr_scales: float = Field(default=5e-3, gt=0)
     lr_quats: float = Field(default=1e-3, gt=0)
     lr_opacity: float = Field(default=5e-2, gt=0)

@@ -3,6 +3,7 @@
 import json
 
 import numpy as np
+import pytest
 import torch
 
 from lift_core.config import RenderSettings, SceneSettings, TrainingSettings
@@ -58,6 +59,28 @@ def test_scores_and_the_returned_model_come_before_densification():
     with torch.no_grad():
         assert psnr(render_view(result, view, trainer.background).rgb.clamp(0, 1), view.image) == \
             log["eval"][-1]["psnr"]
+
+
+def test_position_rate_decays_to_its_final_value_and_higher_sh_bands_step_a_twentieth():
+    gaussians, view = tiny_problem()
+    settings = SETTINGS.model_copy(update={"vanilla_iterations": 5, "distortion_iterations": 0,
+                                           "use_distortion_field": False, "sh_degree": 1})
+    trainer = Trainer(gaussians, [view], settings, scene_extent=4.0)
+    trainer.g.sh_degree = 1
+    before = trainer.g.sh.detach().clone()
+    trainer._iteration()
+    step = (trainer.g.sh.detach() - before).abs()
+    # Adam's first step moves every coefficient with a gradient by the rate itself
+    moved_dc, moved_rest = step[:, 0][step[:, 0] > 0], step[:, 1:4][step[:, 1:4] > 0]
+    assert len(moved_dc) and len(moved_rest)
+    assert moved_dc.mean().item() == pytest.approx(settings.lr_sh, rel=1e-3)
+    assert moved_rest.mean().item() == pytest.approx(settings.lr_sh / 20, rel=1e-3)
+    lrs = {g["name"]: g["lr"] for g in trainer.optimizer.param_groups}
+    assert lrs["means"] == pytest.approx(settings.lr_means * 4.0)
+    trainer.step = 4                                  # the last iteration of 5
+    trainer._iteration()
+    lrs = {g["name"]: g["lr"] for g in trainer.optimizer.param_groups}
+    assert lrs["means"] == pytest.approx(settings.lr_means_final * 4.0)
 
 
 def test_one_axis_stamp_ablation_orders_the_views_along_t_i_and_trains():

@@ -122,6 +122,15 @@ class Trainer:
             {"params": [self.g.sh], "lr": s.lr_sh, "name": "sh"},
         ], eps=1e-15)
 
+    def _set_position_lr(self) -> None:
+        """3DGS's exponential decay of the position learning rate from lr_means to lr_means_final over the run."""
+        s = self.s
+        progress = min(self.step / max(s.vanilla_iterations + s.distortion_iterations - 1, 1), 1.0)
+        lr = s.lr_means * (s.lr_means_final / s.lr_means) ** progress
+        for group in self.optimizer.param_groups:
+            if group["name"] == "means":
+                group["lr"] = lr * self.extent
+
     def _state(self) -> dict:
         return {"step": self.step, "gaussians": {n: getattr(self.g, n).detach() for n in PARAMS},
                 "sh_degree": self.g.sh_degree, "optimizer": self.optimizer.state_dict(),
@@ -205,7 +214,13 @@ class Trainer:
         H, W = view.image.shape[:2]
         if out.info.means2d.grad is not None:
             self.stats.accumulate(out.info.means2d.grad * torch.tensor([W / 2, H / 2]), out.info.radii)
+        self._set_position_lr()
+        rest = self.g.sh[:, 1:].detach().clone() if self.g.sh_degree > 0 else None
         self.optimizer.step()
+        if rest is not None:
+            # 3DGS trains the higher SH bands at a twentieth of the DC rate; Adam's step is linear in the rate
+            with torch.no_grad():
+                self.g.sh[:, 1:] = rest + (self.g.sh[:, 1:] - rest) / 20.0
         if distortion_stage:
             self.field_optimizer.step()
         return {"loss": loss.item(), **terms}
