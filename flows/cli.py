@@ -228,8 +228,10 @@ def cmd_bench_splat(args) -> int:
     if any(v not in SB.ABLATION_VARIANTS for v in variants):
         raise UsageError(f"--variant {args.variant}: allowed: {', '.join(SB.ABLATION_VARIANTS)}")
     half = (args.iterations or 1200) // 2
+    # The field trains `half` iterations here instead of the paper's 14k, so at 10x the paper's field learning rates:
+    # at 1x it learns only a stamp-independent offset in 400 iterations (docs/splatting.md).
     settings = TrainingSettings(vanilla_iterations=half, distortion_iterations=half, sh_degree=0, eval_every=10**9,
-                                w_distort=args.w_distort,
+                                w_distort=args.w_distort, lr_field_planes=1.6e-2, lr_field_mlp=1.6e-3,
                                 checkpoint_every=10**9, input_view_weight=1.0,
                                 densification={"start": 100, "stop": half, "every": 100,
                                                "reset_opacity_every": 10**9},
