@@ -4,7 +4,9 @@ Per pair (i, j): SIFT matches give a homography that initialises DIS optical flo
 converge); a forward-backward check marks consistent flow; the shared focal length is self-calibrated from all pairs'
 fundamental matrices (Mendonca-Cipolla: E = K^T F K must have two equal singular values) unless a prior is given; the
 essential matrix (RANSAC) and its pose give each pair's geometry at unit baseline, and every pointmap pixel is
-triangulated (mid-point). Confidence combines flow consistency, epipolar error and triangulation angle.
+triangulated (mid-point). With known cameras (`match(..., K=, w2c=)`, as benchmarks on posed datasets have) the true
+relative pose replaces the essential matrix and the pointmaps come out at the cameras' metric scale. Confidence
+combines flow consistency, epipolar error and triangulation angle.
 
 This is a geometric stand-in for MASt3R, not the paper's matcher: it needs texture and parallax, and its confidence is
 heuristic.
