@@ -225,8 +225,9 @@ def cmd_bench_splat(args) -> int:
         _emit(SB.splat_benchmark(scene, test, settings, args.seconds), args.json)
         return 0
     variants = list(SB.ABLATION_VARIANTS) if args.ablation else [args.variant]
-    if any(v not in SB.ABLATION_VARIANTS for v in variants):
-        raise UsageError(f"--variant {args.variant}: allowed: {', '.join(SB.ABLATION_VARIANTS)}")
+    allowed = {**SB.ABLATION_VARIANTS, **SB.DIAGNOSTIC_VARIANTS}
+    if any(v not in allowed for v in variants):
+        raise UsageError(f"--variant {args.variant}: allowed: {', '.join(allowed)}")
     half = (args.iterations or 1200) // 2
     # The field trains `half` iterations here instead of the paper's 14k, so at 10x the paper's field learning rates:
     # at 1x it learns only a stamp-independent offset in 400 iterations (docs/splatting.md).
@@ -568,7 +569,8 @@ def build_parser() -> argparse.ArgumentParser:
                    "distance 1")
     p.add_argument("--plan", default="small", help="--synthetic: trajectory preset of the views")
     p.add_argument("--variant", default="distortion-aware", help="--synthetic: clean, vanilla, distortion-aware, "
-                   "no-l-distort, one-axis-stamp, no-depth")
+                   "no-l-distort, one-axis-stamp, no-depth; or true-offsets (a diagnostic: the distortion stage "
+                   "with the displacement's exact offsets instead of a learned field)")
     p.add_argument("--w-distort", type=float, default=0.01, help="--synthetic: L_distort weight (the paper's 0.01)")
     p.add_argument("--ablation", action="store_true", help="--synthetic: run every variant, print {\"rows\": [...]}")
     p.add_argument("--size", type=int, help="longest image side (colmap default 384, synthetic 96)")

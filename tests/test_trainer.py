@@ -130,3 +130,42 @@ def test_synthetic_ablation_scores_clean_held_out_views_and_distortion_costs_psn
                           "gaussians"}
     assert (clean["train_views"], clean["test_views"], clean["iterations"]) == (11, 2, 60)
     assert clean["psnr"] > vanilla["psnr"] + 0.5     # the same budget on distorted frames scores worse on clean views
+
+
+def test_true_offsets_move_each_gaussian_to_where_the_corrupted_frame_shows_it():
+    from lift_core.evaluation.splat_benchmark import TrueOffsets
+
+    W, H = 40, 30
+    K = torch.tensor([[50.0, 0, 20.0], [0, 50.0, 15.0], [0, 0, 1]])
+    c2w = torch.eye(4)
+    c2w[:3, 3] = torch.tensor([0.3, -0.2, 0.1])
+    view = TrainView(torch.zeros(H, W, 3), c2w, K, stamp=torch.tensor([0.5, 0.0]))
+    d = np.zeros((H, W, 2), np.float32)
+    d[..., 0], d[..., 1] = 2.0, -1.0              # the corrupted frame shows, at x, the clean frame at x + (2, -1)
+    means = torch.tensor([[0.5, 0.0, 3.0], [0.0, -0.5, 4.0], [0.2, 0.1, 2.5]])
+    offsets = TrueOffsets([view], [d])(means, view.stamp)
+
+    def project(p):
+        cam = p - c2w[:3, 3]                      # c2w has no rotation
+        return cam[:, :2] / cam[:, 2:] * 50.0 + torch.tensor([20.0, 15.0]), cam[:, 2]
+
+    (uv, z), (uv2, z2) = project(means), project(means + offsets["position"])
+    assert torch.allclose(uv2 - uv, torch.tensor([-2.0, 1.0]).expand(3, 2), atol=1e-4)
+    assert torch.allclose(z2, z, atol=1e-5)
+    assert offsets["rotation"].abs().max() == 0 and offsets["log_scale"].abs().max() == 0
+    TrueOffsets([view, view], [d, d])            # one frame reached along two chains
+    with pytest.raises(ValueError, match="differ in pose or displacement"):
+        TrueOffsets([view, view], [d, -d])
+
+
+def test_a_given_field_replaces_the_learned_one_and_a_parameterless_one_trains():
+    from lift_core.evaluation.splat_benchmark import TrueOffsets
+
+    gaussians, view = tiny_problem()
+    zero = np.zeros((*view.image.shape[:2], 2), np.float32)
+    field = TrueOffsets([view], [zero])
+    settings = SETTINGS.model_copy(update={"vanilla_iterations": 2, "distortion_iterations": 3})
+    trainer = Trainer(gaussians, [view], settings, 4.0, field=field)
+    assert trainer.field is field and trainer.field_optimizer is None
+    trainer.train()
+    assert trainer.step == 5 and trainer.log["nan_skips"] == 0

@@ -6,7 +6,9 @@
   training frames corrupted by the oracle's LVDM-like displacement (growing with the stamp distance, zero at the input
   view), every `holdout`-th view held out and scored CLEAN, so a model that learns the distortions into its canonical
   Gaussians loses PSNR. All variants share the initial points (the true depth of the clean views, voxel-merged), the
-  depth supervision (the true z-depth of each training pose) and the iteration budget.
+  depth supervision (the true z-depth of each training pose) and the iteration budget. A diagnostic variant,
+  `true-offsets`, trains the distortion stage with the displacement's exact offsets (`TrueOffsets`) instead of a
+  learned field: the most a perfect field could recover in the same budget.
 """
 
 from __future__ import annotations
@@ -87,6 +89,48 @@ ABLATION_VARIANTS: dict[str, dict] = {
     "one-axis-stamp": {"one_axis_stamp": True},
     "no-depth": {"use_depth": False},
 }
+# Not part of the paper's table (not run by --ablation): the distortion stage with the true offsets, an upper bound.
+DIAGNOSTIC_VARIANTS: dict[str, dict] = {"true-offsets": {"use_l_distort": False}}
+
+
+class TrueOffsets(torch.nn.Module):
+    """The exact per-frame position offsets of the benchmark's displacement, in place of a learned distortion field (a
+    diagnostic, not a method). A Gaussian whose mean projects to pixel u of a frame moves, at the same camera depth, to
+    u - d(u), where the corrupted frame shows it (d: that frame's displacement, `generation.oracle.displacement`).
+    Frames are looked up by their stamp: frames sharing one (a plan's corner reached along two chains) must share the
+    pose and the displacement."""
+
+    def __init__(self, views: list[TrainView], displacements: list[np.ndarray]):
+        super().__init__()
+        self.frames = {}
+        for view, d in zip(views, displacements, strict=True):
+            key = tuple(view.stamp.tolist())
+            d = torch.from_numpy(d).permute(2, 0, 1)[None].float()
+            if key in self.frames:
+                seen, seen_d = self.frames[key]
+                if not (torch.equal(seen.c2w, view.c2w) and torch.equal(seen.K, view.K) and torch.equal(seen_d, d)):
+                    raise ValueError(f"true offsets: frames with stamp {key} differ in pose or displacement; the "
+                                     "offsets are looked up by stamp, so each stamp needs one frame")
+            self.frames[key] = (view, d)
+
+    def forward(self, means: torch.Tensor, stamp: torch.Tensor) -> dict[str, torch.Tensor]:
+        view, d = self.frames[tuple(stamp.tolist())]
+        H, W = view.image.shape[:2]
+        w2c = torch.linalg.inv(view.c2w)
+        cam = means.detach() @ w2c[:3, :3].T + w2c[:3, 3]
+        z = cam[:, 2:3].clamp_min(1e-6)
+        f, c = view.K[[0, 1], [0, 1]], view.K[:2, 2]
+        uv = cam[:, :2] / z * f + c
+        grid = (uv / torch.tensor([W, H], dtype=uv.dtype) * 2 - 1).view(1, -1, 1, 2)
+        shift = torch.nn.functional.grid_sample(d, grid, align_corners=False, padding_mode="border")[0, :, :, 0].T
+        moved = torch.cat([(uv - shift - c) / f * z, z], 1)
+        world = (moved - w2c[:3, 3]) @ w2c[:3, :3]
+        n = len(means)
+        return {"position": world - means.detach(), "rotation": means.new_zeros(n, 4),
+                "log_scale": means.new_zeros(n, 3)}
+
+    def regularisers(self) -> dict[str, torch.Tensor]:
+        return {"plane_tv": torch.zeros(()), "stamp_smoothness": torch.zeros(())}
 
 
 @dataclass
@@ -97,12 +141,13 @@ class AblationScene:
     points: np.ndarray
     colours: np.ndarray
     extent: float
+    displacements: list[np.ndarray]     # each distorted frame's displacement d [H, W, 2] (for `TrueOffsets`)
 
 
 def ablation_scene(seed: int, trajectory: TrajectorySettings, size: int, distortion: DistortionSettings,
                    holdout: int = 5) -> AblationScene:
     """Render synthetic scene `seed` along the plan at size x size; see the module docstring."""
-    from lift_core.generation.oracle import distort
+    from lift_core.generation.oracle import displacement, distort, frame_rng
     from lift_core.synthetic import default_intrinsics, make_scene, render
     from lift_core.trajectory import plan_trajectory
 
@@ -111,7 +156,7 @@ def ablation_scene(seed: int, trajectory: TrajectorySettings, size: int, distort
     scene = make_scene(SceneSettings(seed=seed))
     K = default_intrinsics(settings)
     Kt = torch.from_numpy(K).float()
-    clean, distorted, test, depth, c2w_train, images = [], [], [], [], [], []
+    clean, distorted, test, depth, c2w_train, images, displacements = [], [], [], [], [], [], []
     for v in range(plan.num_views):
         view = render(scene, plan.c2w[v], K, settings)
         c2w = torch.from_numpy(plan.c2w[v]).float()
@@ -126,6 +171,7 @@ def ablation_scene(seed: int, trajectory: TrajectorySettings, size: int, distort
             continue
         clean.append(as_view(view.rgb))
         distorted.append(as_view(distort(view.rgb, plan.stamps[v], distortion, seed=v)))
+        displacements.append(displacement(plan.stamps[v], distortion, size, size, frame_rng(distortion, v)))
         depth.append(cv2.resize(view.depth, (size // 2, size // 2), interpolation=cv2.INTER_NEAREST))
         c2w_train.append(plan.c2w[v])
         images.append(view.rgb)
@@ -134,23 +180,25 @@ def ablation_scene(seed: int, trajectory: TrajectorySettings, size: int, distort
     median = float(np.median(depth[depth > 0]))
     points, colours = merge_point_cloud(np.stack(images), np.stack(c2w_train), K_half, depth,
                                         np.ones_like(depth), 0.5, 0.03 * median)
-    return AblationScene(clean, distorted, test, points, colours, scene_extent(plan.c2w[:, :3, 3], 0.1 * median))
+    return AblationScene(clean, distorted, test, points, colours, scene_extent(plan.c2w[:, :3, 3], 0.1 * median),
+                         displacements)
 
 
 def synthetic_ablation(scene: AblationScene, settings: TrainingSettings, variants: list[str],
                        on_row=None) -> list[dict]:
-    """Train each variant (names of ABLATION_VARIANTS) with the same budget; return one benchmark row each
-    (`on_row` is called with each row as it is finished)."""
+    """Train each variant (names of ABLATION_VARIANTS or DIAGNOSTIC_VARIANTS) with the same budget; return one
+    benchmark row each (`on_row` is called with each row as it is finished)."""
     total = settings.vanilla_iterations + settings.distortion_iterations
     rows = []
     for name in variants:
-        update = dict(ABLATION_VARIANTS[name])
+        update = dict({**ABLATION_VARIANTS, **DIAGNOSTIC_VARIANTS}[name])
         if update.get("use_distortion_field") is False:
             update.update(vanilla_iterations=total, distortion_iterations=0)
         variant = settings.model_copy(update=update)
         start = time.perf_counter()
+        field = TrueOffsets(scene.distorted, scene.displacements) if name == "true-offsets" else None
         trainer = Trainer(from_points(scene.points, scene.colours), scene.clean if name == "clean" else scene.distorted,
-                          variant, scene.extent)
+                          variant, scene.extent, field=field)
         result, _ = trainer.train()
         rows.append({"variant": name, "train_views": len(scene.clean), "test_views": len(scene.test),
                      "iterations": trainer.step, **score_views(result, scene.test, trainer.background),

@@ -15,28 +15,45 @@ from lift_core.generation.base import ClipRequest
 from lift_core.synthetic import Render, Scene, render
 
 
+def frame_rng(settings: DistortionSettings, seed: int) -> np.random.Generator:
+    """The random stream of one frame's corruptions (its per-frame displacement, colour drift)."""
+    return np.random.default_rng([settings.seed, seed])
+
+
+def displacement(stamp: np.ndarray, settings: DistortionSettings, width: int, height: int,
+                 rng: np.random.Generator) -> np.ndarray:
+    """The geometric part of `distort`: the field d [H, W, 2] in pixels such that the corrupted frame at pixel x shows
+    the clean frame at x + d(x) (zero when displacement_px is 0). `rng` is the frame's stream (`frame_rng`); the
+    per-frame field draws from it."""
+    r = float(np.linalg.norm(stamp))
+    if settings.displacement_px == 0 or r == 0.0:
+        return np.zeros((height, width, 2), np.float32)
+    n = settings.displacement_cells + 1
+
+    def peak(f):
+        return max(float(np.linalg.norm(f, axis=-1).max()), 1e-6)
+
+    if settings.coherence == "stamp":
+        # One smooth field per stamp axis, shared by all frames, scaled so that A alone peaks at displacement_px.
+        axes = np.random.default_rng([settings.seed]).normal(size=(2, n, n, 2)).astype(np.float32)
+        field = cv2.resize((stamp[0] * axes[0] + stamp[1] * axes[1]).astype(np.float32), (width, height),
+                           interpolation=cv2.INTER_CUBIC)
+        return field * settings.displacement_px / peak(cv2.resize(axes[0], (width, height),
+                                                                   interpolation=cv2.INTER_CUBIC))
+    field = cv2.resize(rng.normal(size=(n, n, 2)).astype(np.float32), (width, height), interpolation=cv2.INTER_CUBIC)
+    return field * settings.displacement_px * r / peak(field)
+
+
 def distort(image: np.ndarray, stamp: np.ndarray, settings: DistortionSettings, seed: int) -> np.ndarray:
     """Return `image` [H, W, 3] uint8 corrupted in proportion to |stamp|; the image itself when |stamp| = 0."""
     r = float(np.linalg.norm(stamp))
     if r == 0.0:
         return image
     H, W = image.shape[:2]
-    rng = np.random.default_rng([settings.seed, seed])
+    rng = frame_rng(settings, seed)
     out = image.astype(np.float32)
     if settings.displacement_px > 0:
-        n = settings.displacement_cells + 1
-        def peak(f):
-            return max(float(np.linalg.norm(f, axis=-1).max()), 1e-6)
-
-        if settings.coherence == "stamp":
-            # One smooth field per stamp axis, shared by all frames, scaled so that A alone peaks at displacement_px.
-            axes = np.random.default_rng([settings.seed]).normal(size=(2, n, n, 2)).astype(np.float32)
-            field = cv2.resize((stamp[0] * axes[0] + stamp[1] * axes[1]).astype(np.float32), (W, H),
-                               interpolation=cv2.INTER_CUBIC)
-            field *= settings.displacement_px / peak(cv2.resize(axes[0], (W, H), interpolation=cv2.INTER_CUBIC))
-        else:
-            field = cv2.resize(rng.normal(size=(n, n, 2)).astype(np.float32), (W, H), interpolation=cv2.INTER_CUBIC)
-            field *= settings.displacement_px * r / peak(field)
+        field = displacement(stamp, settings, W, H, rng)
         xs, ys = np.meshgrid(np.arange(W, dtype=np.float32), np.arange(H, dtype=np.float32))
         out = cv2.remap(out, xs + field[..., 0], ys + field[..., 1], cv2.INTER_LINEAR, borderMode=cv2.BORDER_REFLECT)
     if settings.color_shift > 0:

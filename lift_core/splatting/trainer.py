@@ -67,11 +67,13 @@ def scene_extent(centres: np.ndarray, floor: float = 0.0) -> float:
 class Trainer:
     """Trains `gaussians` in place (their tensors become the optimised parameters) on `views`; see the module
     docstring. `checkpoint` is a file path: an existing one is resumed from, and it is rewritten every
-    `checkpoint_every` iterations and at the end."""
+    `checkpoint_every` iterations and at the end. `field` replaces the distortion field the settings would build: any
+    module with the same call and `regularisers()` (the ablation benchmark's true offsets)."""
 
     def __init__(self, gaussians: Gaussians, views: list[TrainView], settings: TrainingSettings, scene_extent: float,
                  checkpoint: str | Path | None = None, eval_views: list[TrainView] | None = None,
-                 lpips: Callable | None = None, progress: Callable[[int, int, dict], None] | None = None):
+                 lpips: Callable | None = None, progress: Callable[[int, int, dict], None] | None = None,
+                 field: torch.nn.Module | None = None):
         if not views:
             raise ValueError("training needs at least one view")
         self.s = settings
@@ -88,14 +90,15 @@ class Trainer:
         self.background = torch.tensor(settings.background)
         self.rng = torch.Generator().manual_seed(settings.seed)
         torch.manual_seed(settings.seed)
-        self.field = None
-        if settings.use_distortion_field and settings.distortion_iterations > 0:
+        self.field = field
+        if field is None and settings.use_distortion_field and settings.distortion_iterations > 0:
             pts = self.g.means.detach()
             pad = 0.05 * (pts.max(0).values - pts.min(0).values)
             aabb = torch.stack([pts.min(0).values - pad, pts.max(0).values + pad])
             self.field = DistortionField(settings.field, aabb)
         self.optimizer = self._gaussian_optimizer()
-        self.field_optimizer = None if self.field is None else torch.optim.Adam([
+        trainable = self.field is not None and any(True for _ in self.field.parameters())
+        self.field_optimizer = None if not trainable else torch.optim.Adam([
             {"params": [p for n, p in self.field.named_parameters() if n.startswith("grids")],
              "lr": settings.lr_field_planes},
             {"params": [p for n, p in self.field.named_parameters() if not n.startswith("grids")],
@@ -154,7 +157,7 @@ class Trainer:
         self.g.sh_degree = state["sh_degree"]
         self.optimizer = self._gaussian_optimizer()
         self.optimizer.load_state_dict(state["optimizer"])
-        if self.field is not None and state["field"] is not None:
+        if self.field_optimizer is not None and state["field_optimizer"] is not None:
             self.field.load_state_dict(state["field"])
             self.field_optimizer.load_state_dict(state["field_optimizer"])
         self.stats = DensifyStats(*state["stats"])
@@ -221,7 +224,7 @@ class Trainer:
             # 3DGS trains the higher SH bands at a twentieth of the DC rate; Adam's step is linear in the rate
             with torch.no_grad():
                 self.g.sh[:, 1:] = rest + (self.g.sh[:, 1:] - rest) / 20.0
-        if distortion_stage:
+        if distortion_stage and self.field_optimizer is not None:
             self.field_optimizer.step()
         return {"loss": loss.item(), **terms}
 
