@@ -21,7 +21,7 @@ import numpy as np
 import torch
 
 from lift_core.alignment import merge_point_cloud
-from lift_core.cameras import scale_intrinsics
+from lift_core.cameras import project_points, scale_intrinsics
 from lift_core.config import DistortionSettings, RenderSettings, SceneSettings, TrainingSettings, TrajectorySettings
 from lift_core.evaluation.metrics import image_scores, lpips_models
 from lift_core.evaluation.registration import GroundTruthScene
@@ -116,15 +116,12 @@ class TrueOffsets(torch.nn.Module):
     def forward(self, means: torch.Tensor, stamp: torch.Tensor) -> dict[str, torch.Tensor]:
         view, d = self.frames[tuple(stamp.tolist())]
         H, W = view.image.shape[:2]
-        w2c = torch.linalg.inv(view.c2w)
-        cam = means.detach() @ w2c[:3, :3].T + w2c[:3, 3]
-        z = cam[:, 2:3].clamp_min(1e-6)
-        f, c = view.K[[0, 1], [0, 1]], view.K[:2, 2]
-        uv = cam[:, :2] / z * f + c
-        grid = (uv / torch.tensor([W, H], dtype=uv.dtype) * 2 - 1).view(1, -1, 1, 2)
+        c2w, K = view.c2w.double().numpy(), view.K.double().numpy()
+        uv, z = project_points(means.detach().double().numpy(), c2w, K)
+        grid = torch.from_numpy(uv / [W, H] * 2 - 1).float().view(1, -1, 1, 2)     # pixel centres at +0.5
         shift = torch.nn.functional.grid_sample(d, grid, align_corners=False, padding_mode="border")[0, :, :, 0].T
-        moved = torch.cat([(uv - shift - c) / f * z, z], 1)
-        world = (moved - w2c[:3, 3]) @ w2c[:3, :3]
+        moved = np.c_[uv - shift.double().numpy(), np.ones(len(uv))] @ np.linalg.inv(K).T * z[:, None]
+        world = torch.from_numpy(moved @ c2w[:3, :3].T + c2w[:3, 3]).to(means.dtype)
         n = len(means)
         return {"position": world - means.detach(), "rotation": means.new_zeros(n, 4),
                 "log_scale": means.new_zeros(n, 3)}

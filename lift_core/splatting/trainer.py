@@ -90,14 +90,15 @@ class Trainer:
         self.background = torch.tensor(settings.background)
         self.rng = torch.Generator().manual_seed(settings.seed)
         torch.manual_seed(settings.seed)
-        self.field = field
-        if field is None and settings.use_distortion_field and settings.distortion_iterations > 0:
+        uses_field = settings.use_distortion_field and settings.distortion_iterations > 0
+        self.field = field if uses_field else None
+        if uses_field and field is None:
             pts = self.g.means.detach()
             pad = 0.05 * (pts.max(0).values - pts.min(0).values)
             aabb = torch.stack([pts.min(0).values - pad, pts.max(0).values + pad])
             self.field = DistortionField(settings.field, aabb)
         self.optimizer = self._gaussian_optimizer()
-        trainable = self.field is not None and any(True for _ in self.field.parameters())
+        trainable = self.field is not None and next(self.field.parameters(), None) is not None
         self.field_optimizer = None if not trainable else torch.optim.Adam([
             {"params": [p for n, p in self.field.named_parameters() if n.startswith("grids")],
              "lr": settings.lr_field_planes},
