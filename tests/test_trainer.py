@@ -132,6 +132,17 @@ def test_synthetic_ablation_scores_clean_held_out_views_and_distortion_costs_psn
     assert clean["psnr"] > vanilla["psnr"] + 0.5     # the same budget on distorted frames scores worse on clean views
 
 
+def test_the_benchmark_draws_the_input_view_as_often_as_the_published_code():
+    from lift_core.evaluation.splat_benchmark import input_view_weight
+
+    assert input_view_weight(241) == pytest.approx(51.0)     # its 241 views plus 50 copies of the input view
+    w = input_view_weight(91)
+    assert w / (w + 90) == pytest.approx(51 / 291)
+    assert input_view_weight(3) == 1.0                      # never below the other views' weight
+    with pytest.raises(ValueError, match="at least 2 training views"):
+        input_view_weight(1)
+
+
 def test_true_offsets_move_each_gaussian_to_where_the_corrupted_frame_shows_it():
     from lift_core.evaluation.splat_benchmark import TrueOffsets
 

@@ -91,6 +91,18 @@ ABLATION_VARIANTS: dict[str, dict] = {
 }
 # Not part of the paper's table (not run by --ablation): the distortion stage with the true offsets, an upper bound.
 DIAGNOSTIC_VARIANTS: dict[str, dict] = {"true-offsets": {"use_l_distort": False}}
+# The published code appends 50 copies of the input view to its 241 training views: the input view is drawn 51 times
+# in 291.
+PUBLISHED_INPUT_SHARE = 51 / 291
+
+
+def input_view_weight(train_views: int, share: float = PUBLISHED_INPUT_SHARE) -> float:
+    """The sampling weight (TrainingSettings.input_view_weight) that draws the input view with probability `share`
+    among `train_views` views (the input view one of them)."""
+    if train_views < 2 or not 0 < share < 1:
+        raise ValueError(f"input view weight: needs at least 2 training views and a share in (0, 1), got "
+                         f"{train_views} views and share {share}")
+    return max(share * (train_views - 1) / (1 - share), 1.0)
 
 
 class TrueOffsets(torch.nn.Module):
