@@ -1,0 +1,73 @@
+"""Benchmark: how fast the distortion field can learn the ablation's true offsets when it is told them directly.
+
+The field is fitted by regression (mean squared error, Adam, one training frame a step, the benchmark's field learning
+rates) to `TrueOffsets` at a sample of the ablation scene's initial points; the relative error (mean |learned - true|
+over mean |true|, over all training frames) is printed at each checkpoint. Training through the photometric loss gets
+a weaker signal than this, so the figure bounds what the field can learn in as many iterations (docs/splatting.md).
+
+Run: python tests/benchmarks/bench_field_fit.py [--size 64] [--distortion 4] [--steps 100,400,1500]
+     [--spatial 32] [--stamp 9]
+Writes one JSON row per checkpoint to stdout.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import time
+
+import torch
+
+from lift_core.config import DistortionFieldSettings, DistortionSettings, TrajectorySettings
+from lift_core.evaluation.splat_benchmark import TrueOffsets, ablation_scene
+from lift_core.splatting.distortion import DistortionField
+
+
+def relative_error(field: DistortionField, means: torch.Tensor, targets: list) -> float:
+    with torch.no_grad():
+        err = sum(float((field(means, s)["position"] - o).norm(dim=1).mean()) for s, o in targets)
+        return err / sum(float(o.norm(dim=1).mean()) for _, o in targets)
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser()
+    parser.add_argument("--size", type=int, default=64)
+    parser.add_argument("--distortion", type=float, default=4.0)
+    parser.add_argument("--steps", default="100,400,1500")
+    parser.add_argument("--spatial", type=int, default=32, help="field spatial resolution (the benchmark's 32)")
+    parser.add_argument("--stamp", type=int, default=9, help="field stamp resolution (the benchmark's 9)")
+    parser.add_argument("--points", type=int, default=4000)
+    args = parser.parse_args()
+    torch.manual_seed(0)
+    scene = ablation_scene(0, TrajectorySettings.model_validate({"preset": "small"}), args.size,
+                           DistortionSettings(displacement_px=args.distortion, coherence="stamp"))
+    true = TrueOffsets(scene.distorted, scene.displacements)
+    points = torch.from_numpy(scene.points).float()
+    means = points[torch.randperm(len(points))[:args.points]]
+    targets = [(v.stamp, true(means, v.stamp)["position"]) for v in scene.distorted]
+    pad = 0.05 * (means.max(0).values - means.min(0).values)
+    settings = DistortionFieldSettings(spatial_resolution=args.spatial, multires=(1, 2), stamp_resolution=args.stamp,
+                                       features=16, hidden=32)
+    field = DistortionField(settings, torch.stack([means.min(0).values - pad, means.max(0).values + pad]))
+    optimizer = torch.optim.Adam([       # the ablation benchmark's field rates (10x the paper's)
+        {"params": [p for n, p in field.named_parameters() if n.startswith("grids")], "lr": 1.6e-2},
+        {"params": [p for n, p in field.named_parameters() if not n.startswith("grids")], "lr": 1.6e-3},
+    ])
+    checkpoints = sorted(int(s) for s in args.steps.split(","))
+    order = torch.randint(len(targets), (checkpoints[-1],))
+    start = time.perf_counter()
+    for step in range(1, checkpoints[-1] + 1):
+        stamp, offsets = targets[int(order[step - 1])]
+        loss = (field(means, stamp)["position"] - offsets).pow(2).sum(-1).mean()
+        optimizer.zero_grad()
+        loss.backward()
+        optimizer.step()
+        if step in checkpoints:
+            print(json.dumps({"steps": step, "spatial": args.spatial, "stamp": args.stamp,
+                              "relative_error": round(relative_error(field, means, targets), 3),
+                              "true_mean": round(sum(float(o.norm(dim=1).mean()) for _, o in targets) / len(targets), 4),
+                              "seconds": round(time.perf_counter() - start, 1)}), flush=True)
+
+
+if __name__ == "__main__":
+    main()
