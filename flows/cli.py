@@ -228,21 +228,11 @@ def cmd_bench_splat(args) -> int:
     allowed = {**SB.ABLATION_VARIANTS, **SB.DIAGNOSTIC_VARIANTS}
     if any(v not in allowed for v in variants):
         raise UsageError(f"--variant {args.variant}: allowed: {', '.join(allowed)}")
-    half = (args.iterations or 1200) // 2
     trajectory = validate_settings(TrajectorySettings, args.plan, f"--plan {args.plan}")
     distortion = validate_settings(DistortionSettings, {"displacement_px": args.distortion, "coherence": "stamp"},
                                    "--distortion")
     scene = SB.ablation_scene(args.synthetic, trajectory, args.size or 96, distortion)
-    # The field trains `half` iterations here instead of the paper's 14k, so at 10x the paper's field learning rates:
-    # at 1x it learns only a stamp-independent offset in 400 iterations (docs/splatting.md). The input view is drawn as
-    # often as in the published code.
-    settings = TrainingSettings(vanilla_iterations=half, distortion_iterations=half, sh_degree=0, eval_every=10**9,
-                                w_distort=args.w_distort, lr_field_planes=1.6e-2, lr_field_mlp=1.6e-3,
-                                checkpoint_every=10**9, input_view_weight=SB.input_view_weight(len(scene.clean)),
-                                densification={"start": 100, "stop": half, "every": 100,
-                                               "reset_opacity_every": 10**9},
-                                field={"spatial_resolution": 32, "multires": [1, 2], "stamp_resolution": 9,
-                                       "features": 16, "hidden": 32})
+    settings = SB.ablation_settings(args.iterations or 1200, len(scene.clean), args.w_distort)
 
     def log_row(row):
         row["distortion_px"] = args.distortion

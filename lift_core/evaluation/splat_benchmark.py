@@ -105,6 +105,20 @@ def input_view_weight(train_views: int, share: float = PUBLISHED_INPUT_SHARE) ->
     return max(share * (train_views - 1) / (1 - share), 1.0)
 
 
+def ablation_settings(iterations: int, train_views: int, w_distort: float = 0.01) -> TrainingSettings:
+    """The ablation's training settings: `iterations` split in half, vanilla then with the field (the paper: 3k + 14k).
+    The field trains a few hundred iterations here instead of 14k, so at 10x the paper's field learning rates (at 1x it
+    learns only a stamp-independent offset in 400 iterations; docs/splatting.md), and the input view of the
+    `train_views` is drawn as often as in the published code."""
+    half = iterations // 2
+    return TrainingSettings(vanilla_iterations=half, distortion_iterations=half, sh_degree=0, eval_every=10**9,
+                            w_distort=w_distort, lr_field_planes=1.6e-2, lr_field_mlp=1.6e-3, checkpoint_every=10**9,
+                            input_view_weight=input_view_weight(train_views),
+                            densification={"start": 100, "stop": half, "every": 100, "reset_opacity_every": 10**9},
+                            field={"spatial_resolution": 32, "multires": [1, 2], "stamp_resolution": 9,
+                                   "features": 16, "hidden": 32})
+
+
 class TrueOffsets(torch.nn.Module):
     """The exact per-frame position offsets of the benchmark's displacement, in place of a learned distortion field (a
     diagnostic, not a method). A Gaussian whose mean projects to pixel u of a frame moves, at the same camera depth, to

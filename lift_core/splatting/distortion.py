@@ -25,6 +25,13 @@ def plane_layout(layout: str) -> tuple[tuple[str, str], ...]:
     return planes + (("t_i", "t_j"),) if layout == "published" else planes
 
 
+def field_box(points: torch.Tensor) -> torch.Tensor:
+    """The field's spatial box [2, 3] around points [N, 3] (the initial Gaussians), padded by 5 % of their extent."""
+    lo, hi = points.min(0).values, points.max(0).values
+    pad = 0.05 * (hi - lo)
+    return torch.stack([lo - pad, hi + pad])
+
+
 class DistortionField(torch.nn.Module):
     def __init__(self, settings: DistortionFieldSettings, aabb: torch.Tensor):
         """aabb: [2, 3] min and max corner of the initial points (the field's spatial box)."""

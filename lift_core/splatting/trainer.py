@@ -19,7 +19,7 @@ import torch
 from lift_core.config import TrainingSettings
 from lift_core.evaluation.metrics import psnr, ssim
 from lift_core.splatting.densify import DensifyStats, densify_and_prune, remap_adam_state, reset_opacity
-from lift_core.splatting.distortion import DistortionField, l_distort
+from lift_core.splatting.distortion import DistortionField, field_box, l_distort
 from lift_core.splatting.gaussians import PARAMS, Gaussians, sh_to_rgb
 from lift_core.splatting.rasterize import rasterize
 
@@ -64,6 +64,14 @@ def scene_extent(centres: np.ndarray, floor: float = 0.0) -> float:
     return max(float(1.1 * np.linalg.norm(centres - centres.mean(0), axis=1).max()), floor)
 
 
+def field_optimizer(field: torch.nn.Module, settings: TrainingSettings) -> torch.optim.Adam:
+    """Adam over a distortion field: its planes at lr_field_planes, its MLP and heads at lr_field_mlp."""
+    return torch.optim.Adam([
+        {"params": [p for n, p in field.named_parameters() if n.startswith("grids")], "lr": settings.lr_field_planes},
+        {"params": [p for n, p in field.named_parameters() if not n.startswith("grids")], "lr": settings.lr_field_mlp},
+    ])
+
+
 class Trainer:
     """Trains `gaussians` in place (their tensors become the optimised parameters) on `views`; see the module
     docstring. `checkpoint` is a file path: an existing one is resumed from, and it is rewritten every
@@ -93,18 +101,10 @@ class Trainer:
         uses_field = settings.use_distortion_field and settings.distortion_iterations > 0
         self.field = field if uses_field else None
         if uses_field and field is None:
-            pts = self.g.means.detach()
-            pad = 0.05 * (pts.max(0).values - pts.min(0).values)
-            aabb = torch.stack([pts.min(0).values - pad, pts.max(0).values + pad])
-            self.field = DistortionField(settings.field, aabb)
+            self.field = DistortionField(settings.field, field_box(self.g.means.detach()))
         self.optimizer = self._gaussian_optimizer()
         trainable = self.field is not None and next(self.field.parameters(), None) is not None
-        self.field_optimizer = None if not trainable else torch.optim.Adam([
-            {"params": [p for n, p in self.field.named_parameters() if n.startswith("grids")],
-             "lr": settings.lr_field_planes},
-            {"params": [p for n, p in self.field.named_parameters() if not n.startswith("grids")],
-             "lr": settings.lr_field_mlp},
-        ])
+        self.field_optimizer = field_optimizer(self.field, settings) if trainable else None
         self.stats = DensifyStats.zeros(len(self.g))
         weights = torch.tensor([settings.input_view_weight if v.is_input else 1.0 for v in views])
         self.view_weights = weights / weights.sum()

@@ -18,9 +18,10 @@ import time
 
 import torch
 
-from lift_core.config import DistortionFieldSettings, DistortionSettings, TrajectorySettings
-from lift_core.evaluation.splat_benchmark import TrueOffsets, ablation_scene
-from lift_core.splatting.distortion import DistortionField
+from lift_core.config import DistortionSettings, TrajectorySettings
+from lift_core.evaluation.splat_benchmark import TrueOffsets, ablation_scene, ablation_settings
+from lift_core.splatting.distortion import DistortionField, field_box
+from lift_core.splatting.trainer import field_optimizer
 
 
 def relative_error(field: DistortionField, means: torch.Tensor, targets: list) -> float:
@@ -45,14 +46,10 @@ def main() -> None:
     points = torch.from_numpy(scene.points).float()
     means = points[torch.randperm(len(points))[:args.points]]
     targets = [(v.stamp, true(means, v.stamp)["position"]) for v in scene.distorted]
-    pad = 0.05 * (means.max(0).values - means.min(0).values)
-    settings = DistortionFieldSettings(spatial_resolution=args.spatial, multires=(1, 2), stamp_resolution=args.stamp,
-                                       features=16, hidden=32)
-    field = DistortionField(settings, torch.stack([means.min(0).values - pad, means.max(0).values + pad]))
-    optimizer = torch.optim.Adam([       # the ablation benchmark's field rates (10x the paper's)
-        {"params": [p for n, p in field.named_parameters() if n.startswith("grids")], "lr": 1.6e-2},
-        {"params": [p for n, p in field.named_parameters() if not n.startswith("grids")], "lr": 1.6e-3},
-    ])
+    settings = ablation_settings(800, len(scene.distorted))       # the ablation's field and its learning rates
+    field = DistortionField(settings.field.model_copy(update={"spatial_resolution": args.spatial,
+                                                              "stamp_resolution": args.stamp}), field_box(means))
+    optimizer = field_optimizer(field, settings)
     checkpoints = sorted(int(s) for s in args.steps.split(","))
     order = torch.randint(len(targets), (checkpoints[-1],))
     start = time.perf_counter()
