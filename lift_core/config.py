@@ -151,9 +151,11 @@ class DistortionSettings(Settings):
 
     displacement_px: float = Field(default=0.0, ge=0, description="peak displacement in pixels at stamp distance 1")
     displacement_cells: int = Field(default=3, ge=1, le=32, description="smoothness: grid cells across the image")
-    coherence: Literal["per-frame", "stamp"] = Field(
+    coherence: Literal["per-frame", "stamp", "scene"] = Field(
         default="per-frame", description="per-frame: an independent displacement field for every frame; stamp: one "
-        "field per stamp axis, combined as t_i * A + t_j * B, so neighbouring frames distort alike (as an LVDM's do)"
+        "field per stamp axis over the image, combined as t_i * A + t_j * B, so neighbouring frames distort alike; "
+        "scene: the same two fields over the input view's image, read where the surface a pixel shows lies in the "
+        "input view, so the distortion stays on the content as the camera moves (as an LVDM's does)"
     )
     color_shift: float = Field(default=0.0, ge=0, le=0.5, description="std of per-channel gain/offset at distance 1")
     blur_sigma_px: float = Field(default=0.0, ge=0, le=10, description="Gaussian blur sigma at distance 1")

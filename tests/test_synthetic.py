@@ -6,7 +6,7 @@ import pytest
 from lift_core.cameras import c2w_to_w2c, pixel_rays
 from lift_core.config import DistortionSettings, RenderSettings, SceneSettings, TrajectorySettings
 from lift_core.generation import run_plan
-from lift_core.generation.oracle import OracleGenerator, distort
+from lift_core.generation.oracle import OracleGenerator, displacement, distort, frame_rng, input_view_pixels
 from lift_core.synthetic import default_intrinsics, make_scene, render
 from lift_core.trajectory import plan_trajectory
 
@@ -91,6 +91,36 @@ def test_stamp_coherent_distortion_makes_neighbouring_frames_distort_alike():
     assert np.abs(distort(img.astype(np.uint8), a, coherent, seed=1) - img).mean() > 1.0
 
 
+def test_input_view_pixels_of_a_sideways_camera_before_a_wall_shift_by_the_disparity():
+    K = np.array([[50.0, 0, 32], [0, 50.0, 24], [0, 0, 1]])
+    depth = np.full((48, 64), 4.0, np.float32)
+    depth[0, 0] = 0.0                                          # no surface: the pixel keeps its own coordinates
+    c2w = np.eye(4)
+    c2w[0, 3] = 0.4                                            # 0.4 to the right: disparity f * 0.4 / 4 = 5 px
+    anchor = input_view_pixels(depth, c2w, K, np.eye(4))
+    ys, xs = np.mgrid[0:48, 0:64]
+    assert np.allclose(anchor[1:, :, 0], xs[1:] + 5.0, atol=1e-4) and np.allclose(anchor[..., 1], ys, atol=1e-4)
+    assert tuple(anchor[0, 0]) == (0.0, 0.0)
+    assert np.allclose(input_view_pixels(depth, np.eye(4), K, np.eye(4))[..., 0], xs, atol=1e-4)
+
+
+def test_scene_coherent_distortion_stays_on_the_surface_as_the_camera_moves():
+    K = np.array([[50.0, 0, 32], [0, 50.0, 24], [0, 0, 1]])
+    depth = np.full((48, 64), 4.0, np.float32)
+    c2w = np.eye(4)
+    c2w[0, 3] = 0.4
+    stamp = np.array([0.6, -0.3])
+    scene, image = (DistortionSettings(displacement_px=3.0, coherence=c) for c in ("scene", "stamp"))
+    at_input = displacement(stamp, image, 64, 48, frame_rng(image, 1))
+    moved = displacement(stamp, scene, 64, 48, frame_rng(scene, 1), input_view_pixels(depth, c2w, K, np.eye(4)))
+    # The frame's pixel x shows the surface that the input view shows at x + 5: it carries that pixel's displacement.
+    assert np.allclose(moved[:, :-5], at_input[:, 5:], atol=1e-4)
+    assert np.abs(moved[:, :-5] - at_input[:, :-5]).max() > 0.1      # not the image-space field of "stamp"
+    assert np.abs(moved).max() > 1.0
+    with pytest.raises(ValueError, match="anchor"):
+        displacement(stamp, scene, 64, 48, frame_rng(scene, 1))
+
+
 def test_articulated_runner_with_oracle_chains_anchors_and_renders_truth():
     scene = make_scene(SceneSettings(seed=5))
     plan = plan_trajectory(TrajectorySettings.model_validate({"preset": "official", "frames_per_clip": 3}))
@@ -111,3 +141,16 @@ def test_oracle_refuses_a_mismatched_anchor_size():
     plan = plan_trajectory(TrajectorySettings.model_validate("tiny"))
     with pytest.raises(ValueError, match="set render.width/height"):
         run_plan(OracleGenerator(scene, RS), plan, np.zeros((10, 10, 3), np.uint8), default_intrinsics(RS), 0)
+
+
+def test_oracle_attaches_a_scene_coherent_distortion_to_the_surface_seen_from_the_input_view():
+    scene = make_scene(SceneSettings(seed=5))
+    plan = plan_trajectory(TrajectorySettings.model_validate({"preset": "official", "frames_per_clip": 3}))
+    K = default_intrinsics(RS)
+    distortion = DistortionSettings(displacement_px=3.0, coherence="scene")
+    frames = run_plan(OracleGenerator(scene, RS, distortion), plan, render(scene, np.eye(4), K, RS).rgb, K, seed=0)
+    v = plan.clip("left/up").views[-1]                 # a chained clip: its anchor is not the input view
+    clean = render(scene, plan.c2w[v], K, RS)
+    anchor = input_view_pixels(clean.depth, plan.c2w[v], K, np.eye(4))
+    assert np.array_equal(frames[v], distort(clean.rgb, plan.stamps[v], distortion, seed=0, anchor=anchor))
+    assert np.abs(frames[v].astype(float) - clean.rgb).mean() > 1.0
