@@ -229,8 +229,8 @@ def cmd_bench_splat(args) -> int:
     if any(v not in allowed for v in variants):
         raise UsageError(f"--variant {args.variant}: allowed: {', '.join(allowed)}")
     trajectory = validate_settings(TrajectorySettings, args.plan, f"--plan {args.plan}")
-    distortion = validate_settings(DistortionSettings, {"displacement_px": args.distortion, "coherence": "stamp"},
-                                   "--distortion")
+    distortion = validate_settings(DistortionSettings, {"displacement_px": args.distortion, "coherence": args.coherence},
+                                   "--distortion/--coherence")
     scene = SB.ablation_scene(args.synthetic, trajectory, args.size or 96, distortion)
     settings = SB.ablation_settings(args.iterations or 1200, len(scene.clean), args.w_distort)
 
@@ -559,6 +559,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--synthetic", type=int, metavar="SEED", help="synthetic scene SEED, frames distorted as an LVDM")
     p.add_argument("--distortion", type=float, default=3.0, help="--synthetic: displacement in pixels at stamp "
                    "distance 1")
+    p.add_argument("--coherence", default="stamp", help="--synthetic: how the displacement varies across frames: "
+                   "stamp (one image-space field per stamp axis), scene (the same fields attached to the surface, "
+                   "read at its input-view pixel) or per-frame (independent)")
     p.add_argument("--plan", default="small", help="--synthetic: trajectory preset of the views")
     p.add_argument("--variant", default="distortion-aware", help="--synthetic: clean, vanilla, distortion-aware, "
                    "no-l-distort, one-axis-stamp, no-depth; or true-offsets (a diagnostic: the distortion stage "

@@ -31,6 +31,12 @@ def test_plan_bad_preset_is_an_error_with_choices(capsys):
     assert "allowed: official, small, tiny" in capsys.readouterr().err
 
 
+def test_bench_splat_names_the_bad_coherence_and_its_choices(capsys):
+    assert main(["bench", "splat", "--synthetic", "0", "--coherence", "content", "--json"]) == 2
+    err = capsys.readouterr().err
+    assert "--coherence" in err and "'per-frame', 'stamp' or 'scene'" in err
+
+
 def test_synth_writes_images_depth_and_cameras(tmp_path, capsys):
     out = tmp_path / "scene"
     assert main(["synth", "--scene", "2", "--out", str(out), "--size", "64", "--json"]) == 0

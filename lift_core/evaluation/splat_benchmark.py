@@ -170,7 +170,7 @@ class AblationScene:
 def ablation_scene(seed: int, trajectory: TrajectorySettings, size: int, distortion: DistortionSettings,
                    holdout: int = 5) -> AblationScene:
     """Render synthetic scene `seed` along the plan at size x size; see the module docstring."""
-    from lift_core.generation.oracle import displacement, distort, frame_rng
+    from lift_core.generation.oracle import displacement, distort, frame_rng, input_view_pixels
     from lift_core.synthetic import default_intrinsics, make_scene, render
     from lift_core.trajectory import plan_trajectory
 
@@ -193,8 +193,9 @@ def ablation_scene(seed: int, trajectory: TrajectorySettings, size: int, distort
             test.append(as_view(view.rgb))
             continue
         clean.append(as_view(view.rgb))
-        distorted.append(as_view(distort(view.rgb, plan.stamps[v], distortion, seed=v)))
-        displacements.append(displacement(plan.stamps[v], distortion, size, size, frame_rng(distortion, v)))
+        anchor = input_view_pixels(view.depth, plan.c2w[v], K, plan.c2w[0]) if distortion.coherence == "scene" else None
+        distorted.append(as_view(distort(view.rgb, plan.stamps[v], distortion, seed=v, anchor=anchor)))
+        displacements.append(displacement(plan.stamps[v], distortion, size, size, frame_rng(distortion, v), anchor))
         depth.append(cv2.resize(view.depth, (size // 2, size // 2), interpolation=cv2.INTER_NEAREST))
         c2w_train.append(plan.c2w[v])
         images.append(view.rgb)
