@@ -1,12 +1,14 @@
 """Benchmark: how fast the distortion field can learn the ablation's true offsets when it is told them directly.
 
 The field is fitted by regression (mean squared error, Adam, one training frame a step, the benchmark's field learning
-rates) to `TrueOffsets` at a sample of the ablation scene's initial points; the relative error (mean |learned - true|
-over mean |true|, over all training frames) is printed at each checkpoint. Training through the photometric loss gets
+rates) to `TrueOffsets` at a sample of the ablation scene's initial points, each frame at the points it sees (in the
+image, in front of the camera: elsewhere the true offsets are undefined and the photometric loss does not see them);
+the relative error (mean |learned - true| over mean |true|, over those points of all training frames) is printed at
+each checkpoint. Training through the photometric loss gets
 a weaker signal than this, so the figure bounds what the field can learn in as many iterations (docs/splatting.md).
 
 Run: python tests/benchmarks/bench_field_fit.py [--size 64] [--distortion 4] [--steps 100,400,1500]
-     [--spatial 32] [--stamp 9]
+     [--spatial 32] [--stamp 9] [--coherence stamp|scene]
 Writes one JSON row per checkpoint to stdout.
 """
 
@@ -18,6 +20,7 @@ import time
 
 import torch
 
+from lift_core.cameras import project_points
 from lift_core.config import DistortionSettings, TrajectorySettings
 from lift_core.evaluation.splat_benchmark import TrueOffsets, ablation_scene, ablation_settings
 from lift_core.splatting.distortion import DistortionField, field_box
@@ -26,8 +29,15 @@ from lift_core.splatting.trainer import field_optimizer
 
 def relative_error(field: DistortionField, means: torch.Tensor, targets: list) -> float:
     with torch.no_grad():
-        err = sum(float((field(means, s)["position"] - o).norm(dim=1).mean()) for s, o in targets)
-        return err / sum(float(o.norm(dim=1).mean()) for _, o in targets)
+        err = sum(float((field(means[k], s)["position"] - o).norm(dim=1).sum()) for s, k, o in targets)
+        return err / sum(float(o.norm(dim=1).sum()) for _, _, o in targets)
+
+
+def seen(view, means: torch.Tensor) -> torch.Tensor:
+    """Mask [N] of the points that project into `view`'s image in front of its camera."""
+    uv, z = project_points(means.double().numpy(), view.c2w.double().numpy(), view.K.double().numpy())
+    H, W = view.image.shape[:2]
+    return torch.from_numpy((z > 0) & (uv[:, 0] >= 0) & (uv[:, 0] < W) & (uv[:, 1] >= 0) & (uv[:, 1] < H))
 
 
 def main() -> None:
@@ -38,14 +48,15 @@ def main() -> None:
     parser.add_argument("--spatial", type=int, default=32, help="field spatial resolution (the benchmark's 32)")
     parser.add_argument("--stamp", type=int, default=9, help="field stamp resolution (the benchmark's 9)")
     parser.add_argument("--points", type=int, default=4000)
+    parser.add_argument("--coherence", default="stamp", help="the displacement's coherence (stamp or scene)")
     args = parser.parse_args()
     torch.manual_seed(0)
     scene = ablation_scene(0, TrajectorySettings.model_validate({"preset": "small"}), args.size,
-                           DistortionSettings(displacement_px=args.distortion, coherence="stamp"))
+                           DistortionSettings(displacement_px=args.distortion, coherence=args.coherence))
     true = TrueOffsets(scene.distorted, scene.displacements)
     points = torch.from_numpy(scene.points).float()
     means = points[torch.randperm(len(points))[:args.points]]
-    targets = [(v.stamp, true(means, v.stamp)["position"]) for v in scene.distorted]
+    targets = [(v.stamp, k, true(means[k], v.stamp)["position"]) for v in scene.distorted for k in [seen(v, means)]]
     settings = ablation_settings(800, len(scene.distorted))       # the ablation's field and its learning rates
     field = DistortionField(settings.field.model_copy(update={"spatial_resolution": args.spatial,
                                                               "stamp_resolution": args.stamp}), field_box(means))
@@ -54,15 +65,15 @@ def main() -> None:
     order = torch.randint(len(targets), (checkpoints[-1],))
     start = time.perf_counter()
     for step in range(1, checkpoints[-1] + 1):
-        stamp, offsets = targets[int(order[step - 1])]
-        loss = (field(means, stamp)["position"] - offsets).pow(2).sum(-1).mean()
+        stamp, k, offsets = targets[int(order[step - 1])]
+        loss = (field(means[k], stamp)["position"] - offsets).pow(2).sum(-1).mean()
         optimizer.zero_grad()
         loss.backward()
         optimizer.step()
         if step in checkpoints:
-            print(json.dumps({"steps": step, "spatial": args.spatial, "stamp": args.stamp,
+            print(json.dumps({"steps": step, "spatial": args.spatial, "stamp": args.stamp, "coherence": args.coherence,
                               "relative_error": round(relative_error(field, means, targets), 3),
-                              "true_mean": round(sum(float(o.norm(dim=1).mean()) for _, o in targets) / len(targets), 4),
+                              "true_mean": round(sum(float(o.norm(dim=1).mean()) for _, _, o in targets) / len(targets), 4),
                               "seconds": round(time.perf_counter() - start, 1)}), flush=True)
 
 
