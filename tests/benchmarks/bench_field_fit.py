@@ -4,7 +4,8 @@ The field is fitted by regression (mean squared error, Adam, one training frame 
 rates) to `TrueOffsets` at a sample of the ablation scene's initial points, each frame at the points it sees (in the
 image, in front of the camera: elsewhere the true offsets are undefined and the photometric loss does not see them);
 the relative error (mean |learned - true| over mean |true|, over those points of all training frames) is printed at
-each checkpoint. Training through the photometric loss gets
+each checkpoint. The first row is the floor of a field that is linear in the stamp at each point: the relative error
+left by the best per-point fit a + t_i b + t_j c to the true offsets of the frames that see the point. Training through the photometric loss gets
 a weaker signal than this, so the figure bounds what the field can learn in as many iterations (docs/splatting.md).
 
 Run: python tests/benchmarks/bench_field_fit.py [--size 64] [--distortion 4] [--steps 100,400,1500]
@@ -33,6 +34,22 @@ def relative_error(field: DistortionField, means: torch.Tensor, targets: list) -
         return err / sum(float(o.norm(dim=1).sum()) for _, _, o in targets)
 
 
+def linear_fit_residual(stamps: torch.Tensor, masks: torch.Tensor, offsets: torch.Tensor) -> float:
+    """Relative error of the best per-point fit a + t_i b + t_j c, over the frames that see each point (at least 4).
+    stamps [F, 2], masks [F, N] bool, offsets [F, N, 3]."""
+    basis = torch.cat([torch.ones(len(stamps), 1), stamps], 1).double()
+    err = total = 0.0
+    for n in range(masks.shape[1]):
+        k = masks[:, n]
+        if int(k.sum()) < 4:
+            continue
+        y = offsets[k, n].double()
+        fit = basis[k] @ torch.linalg.lstsq(basis[k], y).solution
+        err += float((y - fit).norm(dim=1).sum())
+        total += float(y.norm(dim=1).sum())
+    return err / total
+
+
 def seen(view, means: torch.Tensor) -> torch.Tensor:
     """Mask [N] of the points that project into `view`'s image in front of its camera."""
     uv, z = project_points(means.double().numpy(), view.c2w.double().numpy(), view.K.double().numpy())
@@ -56,7 +73,12 @@ def main() -> None:
     true = TrueOffsets(scene.distorted, scene.displacements)
     points = torch.from_numpy(scene.points).float()
     means = points[torch.randperm(len(points))[:args.points]]
-    targets = [(v.stamp, k, true(means[k], v.stamp)["position"]) for v in scene.distorted for k in [seen(v, means)]]
+    masks = torch.stack([seen(v, means) for v in scene.distorted])
+    everywhere = torch.stack([true(means, v.stamp)["position"] for v in scene.distorted])
+    stamps = torch.stack([v.stamp for v in scene.distorted])
+    print(json.dumps({"coherence": args.coherence,
+                      "linear_fit_residual": round(linear_fit_residual(stamps, masks, everywhere), 3)}), flush=True)
+    targets = [(stamp, k, offsets[k]) for stamp, k, offsets in zip(stamps, masks, everywhere)]
     settings = ablation_settings(800, len(scene.distorted))       # the ablation's field and its learning rates
     field = DistortionField(settings.field.model_copy(update={"spatial_resolution": args.spatial,
                                                               "stamp_resolution": args.stamp}), field_box(means))
