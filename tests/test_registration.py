@@ -68,3 +68,5 @@ def test_flow_matcher_with_known_cameras_triangulates_at_metric_scale():
     assert np.median(unit.pts_i[..., 2][good] * 0.4 / true[good]) == pytest.approx(1.0, abs=0.05)
     with pytest.raises(MatchingError, match="both K and w2c"):
         matcher.match(images, [(0, 1)], K=K)
+    with pytest.raises(MatchingError, match=r"w2c \[2, 4, 4\].*got K \(3, 3\) and w2c \(4, 4\)"):
+        matcher.match(images, [(0, 1)], K=K, w2c=np.linalg.inv(c2w)[0])       # one matrix for two images

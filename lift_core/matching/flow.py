@@ -208,6 +208,9 @@ class FlowMatcher:
         pointmaps are at the cameras' metric scale; otherwise the essential matrix gives it at unit baseline."""
         if (K is None) != (w2c is None):
             raise MatchingError("known cameras need both K and w2c (or neither)")
+        if K is not None and (np.shape(K) != (3, 3) or np.shape(w2c) != (len(images), 4, 4)):
+            raise MatchingError(f"known cameras: K must be [3, 3] and w2c [{len(images)}, 4, 4] (one world-to-camera "
+                                f"matrix per image); got K {np.shape(K)} and w2c {np.shape(w2c)}")
         small = [_resize_longest(im, self.image_size) for im in images]
         H, W = small[0].shape[:2]
         scale_to_small = W / images.shape[2]
