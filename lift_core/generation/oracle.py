@@ -56,11 +56,11 @@ def displacement(stamp: np.ndarray, settings: DistortionSettings, width: int, he
         # "stamp" reads it at the frame's pixel, "scene" at the input-view pixel of the surface the frame shows there.
         axes = np.random.default_rng([settings.seed]).normal(size=(2, n, n, 2)).astype(np.float32)
         a, b = (cv2.resize(axis, (width, height), interpolation=cv2.INTER_CUBIC) for axis in axes)
+        scale = settings.displacement_px / peak(a)
         if settings.coherence == "scene":
             a, b = (cv2.remap(f, anchor[..., 0], anchor[..., 1], cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
                     for f in (a, b))
-        return (stamp[0] * a + stamp[1] * b).astype(np.float32) * settings.displacement_px / peak(
-            cv2.resize(axes[0], (width, height), interpolation=cv2.INTER_CUBIC))
+        return ((stamp[0] * a + stamp[1] * b) * scale).astype(np.float32)
     field = cv2.resize(rng.normal(size=(n, n, 2)).astype(np.float32), (width, height), interpolation=cv2.INTER_CUBIC)
     return field * settings.displacement_px * r / peak(field)
 
