@@ -256,6 +256,12 @@ def project_points(points_world, c2w, K) -> tuple[np.ndarray, np.ndarray]:
     return uv, z
 
 
+def in_image(uv: np.ndarray, z: np.ndarray, width: int, height: int) -> np.ndarray:
+    """Mask of the projections (`project_points`' pixels [..., N, 2] and z-depth [..., N]) that fall inside a
+    width x height image in front of the camera."""
+    return (z > 0) & (uv[..., 0] >= 0) & (uv[..., 0] < width) & (uv[..., 1] >= 0) & (uv[..., 1] < height)
+
+
 def pixel_rays(K, width: int, height: int) -> np.ndarray:
     """Return camera-frame ray directions [H, W, 3] through pixel centres, scaled so that z = 1.
 

@@ -23,7 +23,7 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 
-from lift_core.cameras import c2w_to_w2c, project_points, rotation_angle_deg, scale_intrinsics
+from lift_core.cameras import c2w_to_w2c, in_image, project_points, rotation_angle_deg, scale_intrinsics
 from lift_core.config import EvaluationSettings
 from lift_core.evaluation.datasets import DatasetError, DatasetScene
 from lift_core.evaluation.metrics import LPIPS, image_scores, lpips_models
@@ -143,7 +143,7 @@ def _true_depth(source: str, inp: EvalView, views: list[EvalView], points: np.nd
         if points is None or len(points) < MIN_SCALE_SAMPLES:
             return None
         uv, z = project_points(points, inp.c2w, inp.K)
-        inside = (z > 0) & (uv[:, 0] >= 0) & (uv[:, 0] < W) & (uv[:, 1] >= 0) & (uv[:, 1] < H)
+        inside = in_image(uv, z, W, H)
         depth = np.zeros((H, W))
         cols, rows = uv[inside, 0].astype(int), uv[inside, 1].astype(int)
         order = np.argsort(-z[inside])                     # nearest point last, so it wins its pixel

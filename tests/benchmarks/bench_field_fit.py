@@ -5,8 +5,9 @@ rates) to `TrueOffsets` at a sample of the ablation scene's initial points, each
 image, in front of the camera: elsewhere the true offsets are undefined and the photometric loss does not see them);
 the relative error (mean |learned - true| over mean |true|, over those points of all training frames) is printed at
 each checkpoint. The first row is the floor of a field that is linear in the stamp at each point: the relative error
-left by the best per-point fit a + t_i b + t_j c to the true offsets of the frames that see the point. Training through the photometric loss gets
-a weaker signal than this, so the figure bounds what the field can learn in as many iterations (docs/splatting.md).
+left by the best per-point fit a + t_i b + t_j c to the true offsets of the frames that see the point. Training
+through the photometric loss gets a weaker signal than this, so the figure bounds what the field can learn in as many
+iterations (docs/splatting.md).
 
 Run: python tests/benchmarks/bench_field_fit.py [--size 64] [--distortion 4] [--steps 100,400,1500]
      [--spatial 32] [--stamp 9] [--coherence stamp|scene]
@@ -21,7 +22,7 @@ import time
 
 import torch
 
-from lift_core.cameras import project_points
+from lift_core.cameras import in_image, project_points
 from lift_core.config import DistortionSettings, TrajectorySettings
 from lift_core.evaluation.splat_benchmark import TrueOffsets, ablation_scene, ablation_settings
 from lift_core.splatting.distortion import DistortionField, field_box
@@ -54,7 +55,7 @@ def seen(view, means: torch.Tensor) -> torch.Tensor:
     """Mask [N] of the points that project into `view`'s image in front of its camera."""
     uv, z = project_points(means.double().numpy(), view.c2w.double().numpy(), view.K.double().numpy())
     H, W = view.image.shape[:2]
-    return torch.from_numpy((z > 0) & (uv[:, 0] >= 0) & (uv[:, 0] < W) & (uv[:, 1] >= 0) & (uv[:, 1] < H))
+    return torch.from_numpy(in_image(uv, z, W, H))
 
 
 def main() -> None:
@@ -85,6 +86,7 @@ def main() -> None:
     optimizer = field_optimizer(field, settings)
     checkpoints = sorted(int(s) for s in args.steps.split(","))
     order = torch.randint(len(targets), (checkpoints[-1],))
+    true_mean = sum(float(o.norm(dim=1).mean()) for _, _, o in targets) / len(targets)
     start = time.perf_counter()
     for step in range(1, checkpoints[-1] + 1):
         stamp, k, offsets = targets[int(order[step - 1])]
@@ -93,9 +95,10 @@ def main() -> None:
         loss.backward()
         optimizer.step()
         if step in checkpoints:
-            print(json.dumps({"steps": step, "spatial": args.spatial, "stamp": args.stamp, "coherence": args.coherence,
+            print(json.dumps({"steps": step, "spatial": args.spatial, "stamp": args.stamp,
+                              "coherence": args.coherence,
                               "relative_error": round(relative_error(field, means, targets), 3),
-                              "true_mean": round(sum(float(o.norm(dim=1).mean()) for _, _, o in targets) / len(targets), 4),
+                              "true_mean": round(true_mean, 4),
                               "seconds": round(time.perf_counter() - start, 1)}), flush=True)
 
 
