@@ -204,6 +204,12 @@ def cmd_bench_splat(args) -> int:
 
     if (args.colmap is None) == (args.synthetic is None):
         raise UsageError("give one scene source: --colmap DIR (real photos) or --synthetic SEED (ablation scene)")
+    from lift_core.splatting.trainer import training_device
+
+    try:
+        training_device(args.device)
+    except ValueError as exc:
+        raise UsageError(f"--device {args.device}: {exc}") from exc
     if args.colmap:
         from lift_core.evaluation.registration import colmap_source
 
@@ -217,7 +223,7 @@ def cmd_bench_splat(args) -> int:
         if len(test) != len(args.test.split(",")):
             raise UsageError(f"--test {args.test}: names not among the scene's images ({', '.join(names)})")
         iterations = args.iterations or 100000
-        settings = TrainingSettings(vanilla_iterations=iterations, distortion_iterations=0,
+        settings = TrainingSettings(vanilla_iterations=iterations, distortion_iterations=0, device=args.device,
                                     use_distortion_field=False, eval_every=100, sh_degree=0,
                                     checkpoint_every=10**9,
                                     densification={"start": 200, "stop": iterations, "every": 100,
@@ -232,7 +238,11 @@ def cmd_bench_splat(args) -> int:
     distortion = validate_settings(DistortionSettings, {"displacement_px": args.distortion, "coherence": args.coherence},
                                    "--distortion/--coherence")
     scene = SB.ablation_scene(args.synthetic, trajectory, args.size or 96, distortion)
-    settings = SB.ablation_settings(args.iterations or 1200, len(scene.clean), args.w_distort)
+    try:
+        settings = SB.ablation_settings(args.iterations or 1200, len(scene.clean), args.w_distort,
+                                        args.vanilla_iterations, args.device)
+    except ValueError as exc:
+        raise UsageError(f"--iterations/--vanilla-iterations: {exc}") from exc
 
     def log_row(row):
         row["distortion_px"] = args.distortion
@@ -250,11 +260,11 @@ def cmd_lift(args) -> int:
 
     config = with_overrides(load_config(args.config), args.set or [])
     read_input_image(args.image, config.input.min_side, config.input.max_side)   # fail before Prefect starts
-    from lift_core.pipeline import missing_checkpoints
+    from lift_core.pipeline import unmet_requirements
 
-    missing = missing_checkpoints(config)
-    if missing:
-        raise UsageError("missing checkpoints:\n  " + "\n  ".join(missing))
+    unmet = unmet_requirements(config)
+    if unmet:
+        raise UsageError("this configuration cannot run here:\n  " + "\n  ".join(unmet))
     from prefect.task_runners import ThreadPoolTaskRunner
 
     from flows.lift import LiftOptions, lift
@@ -306,14 +316,14 @@ def cmd_evaluate(args) -> int:
     """Run the `benchmark` flow; print one JSON line per scene row, then the summary (exit 1 if a scene failed)."""
     from lift_core.config import with_overrides
     from lift_core.evaluation.datasets import scene_folders
-    from lift_core.pipeline import missing_checkpoints
+    from lift_core.pipeline import unmet_requirements
 
     config = with_overrides(load_config(args.config), args.set or [])
     scenes = scene_list(args.scenes, args.dataset)
     scene_folders(args.dataset, args.root, scenes)            # bad kind, root or names: fail before Prefect starts
-    missing = missing_checkpoints(config)
-    if missing:
-        raise UsageError("missing checkpoints:\n  " + "\n  ".join(missing))
+    unmet = unmet_requirements(config)
+    if unmet:
+        raise UsageError("this configuration cannot run here:\n  " + "\n  ".join(unmet))
     from flows.evaluate import EvaluateOptions, benchmark
 
     flow = benchmark
@@ -423,6 +433,13 @@ def cmd_doctor(args) -> int:
     gsplat_ok, why = _importable("gsplat")
     rows["rasterizer:gsplat"] = {"ok": gsplat_ok and cuda, "why": why + ("" if cuda else "; needs CUDA")}
     rows["rasterizer:torch"] = {"ok": True, "why": "pure torch, CPU"}
+    from lift_core.splatting.trainer import training_device
+
+    try:
+        device, backend = training_device(config.training.device)
+        rows["training:device"] = {"ok": True, "why": f"training.device {config.training.device}: {device} ({backend})"}
+    except ValueError as exc:
+        rows["training:device"] = {"ok": False, "why": str(exc)}
     for name, module, extra in (("generation:motionctrl", "diffusers", "models"), ("depth:transformers", "transformers",
                                                                                   "models"),
                                 ("matching:mast3r", "mast3r", None)):
@@ -571,7 +588,11 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--size", type=int, help="longest image side (colmap default 384, synthetic 96)")
     p.add_argument("--iterations", type=int, help="iterations (colmap: cap, default unbounded; synthetic: 1200, "
                    "half vanilla, half with the field)")
+    p.add_argument("--vanilla-iterations", type=int, help="--synthetic: of --iterations, how many train vanilla "
+                   "before the field (default half; the paper: 3000 of 17000)")
     p.add_argument("--seconds", type=float, default=600.0, help="--colmap: time budget")
+    p.add_argument("--device", choices=["auto", "cpu", "cuda"], default="auto", help="training device: cpu (torch "
+                   "tile rasterizer) or cuda (gsplat); auto: cuda when a GPU and gsplat are there")
     p.add_argument("--json", action="store_true")
     p.set_defaults(func=cmd_bench_splat)
 

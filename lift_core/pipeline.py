@@ -33,7 +33,7 @@ from lift_core.generation.base import FrameGenerator, generate_checked
 from lift_core.matching import make_matcher, pair_graph, run_matcher
 from lift_core.matching.base import PairPointmaps
 from lift_core.splatting.gaussians import Gaussians, from_points
-from lift_core.splatting.trainer import Trainer, TrainView, scene_extent
+from lift_core.splatting.trainer import Trainer, TrainView, scene_extent, training_device
 from lift_core.trajectory import Clip, Plan
 
 
@@ -42,9 +42,10 @@ def input_K(config: LiftConfig) -> np.ndarray:
     return intrinsics_from_fov(config.input.width, config.input.height, config.generation.fov_x_deg)
 
 
-def missing_checkpoints(config: LiftConfig) -> list[str]:
-    """Return one line per file or folder the configured backends need and that does not exist, naming the setting
-    to change; empty when everything is in place (the weight-free backends need nothing)."""
+def unmet_requirements(config: LiftConfig) -> list[str]:
+    """Return one line per file or folder the configured backends need and that does not exist, and for a training
+    device this machine lacks, naming the setting to change; empty when everything is in place (the weight-free
+    backends on the CPU need nothing)."""
     from pathlib import Path
 
     needed = []
@@ -66,6 +67,10 @@ def missing_checkpoints(config: LiftConfig) -> list[str]:
             lines.append(f"{setting} is not set: point it at {what} (or choose a weight-free backend)")
         elif not Path(path).expanduser().exists():
             lines.append(f"{setting} = {path}: does not exist; point it at {what}")
+    try:
+        training_device(config.training.device)
+    except ValueError as exc:
+        lines.append(str(exc))
     return lines
 
 

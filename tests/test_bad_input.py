@@ -6,6 +6,7 @@ from __future__ import annotations
 import cv2
 import numpy as np
 import pytest
+import torch
 
 from flows.cli import main
 from lift_core.config import ConfigError, LiftConfig, with_overrides
@@ -87,6 +88,12 @@ def test_a_missing_checkpoint_names_the_setting(rgb, tmp_path, capsys):
     assert "depth.checkpoint" in err and "da2.onnx: does not exist" in err
     err = lift_error(capsys, rgb, "--set", "matching.backend=mast3r")
     assert "matching.checkpoint is not set" in err
+
+
+@pytest.mark.skipif(torch.cuda.is_available(), reason="the machine has a GPU")
+def test_a_cuda_training_device_on_a_machine_without_one_fails_before_anything_runs(rgb, capsys):
+    err = lift_error(capsys, rgb, "--set", "training.device=cuda")
+    assert "training.device is 'cuda' but torch sees no CUDA GPU" in err and "set training.device to cpu" in err
 
 
 def test_overrides_parse_yaml_values():

@@ -37,6 +37,17 @@ def test_bench_splat_names_the_bad_coherence_and_its_choices(capsys):
     assert "--coherence" in err and "'per-frame', 'stamp' or 'scene'" in err
 
 
+def test_bench_splat_checks_the_device_and_the_iteration_split_before_training(capsys):
+    import torch
+
+    if not torch.cuda.is_available():
+        assert main(["bench", "splat", "--synthetic", "0", "--device", "cuda", "--json"]) == 2
+        assert "--device cuda: training.device is 'cuda' but torch sees no CUDA GPU" in capsys.readouterr().err
+    assert main(["bench", "splat", "--synthetic", "0", "--plan", "tiny", "--size", "16", "--iterations", "10",
+                 "--vanilla-iterations", "11", "--json"]) == 2
+    assert "vanilla iterations 11 must be in 1..10" in capsys.readouterr().err
+
+
 def test_synth_writes_images_depth_and_cameras(tmp_path, capsys):
     out = tmp_path / "scene"
     assert main(["synth", "--scene", "2", "--out", str(out), "--size", "64", "--json"]) == 0

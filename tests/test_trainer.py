@@ -9,7 +9,7 @@ import torch
 from lift_core.config import RenderSettings, SceneSettings, TrainingSettings
 from lift_core.evaluation.metrics import psnr
 from lift_core.splatting.gaussians import from_points
-from lift_core.splatting.trainer import Trainer, TrainView, render_view
+from lift_core.splatting.trainer import Trainer, TrainView, render_view, training_device
 from lift_core.synthetic import default_intrinsics, make_scene, render
 
 RS = RenderSettings(width=32, height=32, supersample=1)
@@ -88,7 +88,7 @@ def test_one_axis_stamp_ablation_orders_the_views_along_t_i_and_trains():
     views = [view, TrainView(view.image, view.c2w, view.K, torch.tensor([0.5, 0.5])),
              TrainView(view.image, view.c2w, view.K, torch.tensor([-0.5, 0.2]))]
     trainer = Trainer(gaussians, views, SETTINGS.model_copy(update={"one_axis_stamp": True}), scene_extent=4.0)
-    assert [trainer._stamp(v).tolist() for v in views] == [[-1.0, 0.0], [0.0, 0.0], [1.0, 0.0]]
+    assert [stamp.tolist() for stamp in trainer.stamps] == [[-1.0, 0.0], [0.0, 0.0], [1.0, 0.0]]
     trainer.train()
     assert trainer.step == 50
 
@@ -180,3 +180,53 @@ def test_a_given_field_replaces_the_learned_one_and_a_parameterless_one_trains()
     assert trainer.field is field and trainer.field_optimizer is None
     trainer.train()
     assert trainer.step == 5 and trainer.log["nan_skips"] == 0
+
+
+def test_the_training_device_picks_the_rasterizer_and_names_the_fix_for_a_missing_gpu():
+    assert training_device("cpu") == (torch.device("cpu"), "torch")
+    try:
+        import gsplat  # noqa: F401
+        gsplat_ok = True
+    except ImportError:
+        gsplat_ok = False
+    auto = training_device("auto")
+    assert auto == ((torch.device("cuda"), "gsplat") if torch.cuda.is_available() and gsplat_ok
+                    else (torch.device("cpu"), "torch"))
+    if not torch.cuda.is_available():
+        with pytest.raises(ValueError, match="no CUDA GPU; set training.device to cpu or auto"):
+            training_device("cuda")
+    with pytest.raises(ValueError, match="allowed: auto, cpu, cuda"):
+        training_device("tpu")
+
+
+def test_the_log_says_where_training_ran_and_the_model_comes_back_on_the_cpu():
+    gaussians, view = tiny_problem()
+    settings = SETTINGS.model_copy(update={"vanilla_iterations": 2, "distortion_iterations": 2, "device": "cpu"})
+    result, log = Trainer(gaussians, [view], settings, 4.0).train()
+    assert (log["device"], log["rasterizer"]) == ("cpu", "torch") and result.means.device.type == "cpu"
+
+
+@pytest.mark.skipif(not torch.cuda.is_available(), reason="needs a CUDA GPU and gsplat (the cuda extra)")
+def test_cuda_training_with_gsplat_densifies_trains_the_field_and_matches_the_cpu_fit():
+    pytest.importorskip("gsplat")
+    gaussians, view = tiny_problem()
+    scores = {}
+    for device in ("cpu", "cuda"):
+        trainer = Trainer(gaussians, [view], SETTINGS.model_copy(update={"device": device}), 4.0, eval_views=[view])
+        result, log = trainer.train()
+        assert result.means.device.type == "cpu" and log["nan_skips"] == 0
+        assert [g["count"] for g in log["gaussians"]][-1] > len(gaussians)       # it densified
+        assert any(p.grad is not None and p.grad.abs().sum() > 0 for p in trainer.field.parameters())
+        scores[device] = log["eval"][-1]["psnr"]
+    assert abs(scores["cuda"] - scores["cpu"]) < 1.0      # float32 kernels differ; the fit must not
+
+
+def test_the_ablation_splits_its_iterations_as_asked_and_densifies_until_the_field_stage():
+    from lift_core.evaluation.splat_benchmark import ablation_settings
+
+    half = ablation_settings(800, 91)
+    assert (half.vanilla_iterations, half.distortion_iterations, half.densification.stop) == (400, 400, 400)
+    paper = ablation_settings(17000, 91, vanilla_iterations=3000)
+    assert (paper.vanilla_iterations, paper.distortion_iterations, paper.densification.stop) == (3000, 14000, 3000)
+    with pytest.raises(ValueError, match="vanilla iterations 0 must be in 1..800"):
+        ablation_settings(800, 91, vanilla_iterations=0)

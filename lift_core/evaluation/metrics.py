@@ -36,7 +36,7 @@ def ssim(pred: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
     if pred.ndim == 3:
         pred, target = pred.permute(2, 0, 1)[None], target.permute(2, 0, 1)[None]
     C = pred.shape[1]
-    w = _gaussian_window(dtype=pred.dtype).expand(C, 1, 11, 11)
+    w = _gaussian_window(dtype=pred.dtype).to(pred.device).expand(C, 1, 11, 11)
     mu1 = F.conv2d(pred, w, padding=5, groups=C)
     mu2 = F.conv2d(target, w, padding=5, groups=C)
     s11 = F.conv2d(pred * pred, w, padding=5, groups=C) - mu1**2
@@ -126,7 +126,7 @@ class LPIPS(torch.nn.Module):
             pred, target = pred.permute(2, 0, 1)[None], target.permute(2, 0, 1)[None]
         feats = []
         for x in (pred, target):
-            x = ((2 * x - 1) - self.SHIFT.to(x.dtype)) / self.SCALE.to(x.dtype)
+            x = ((2 * x - 1) - self.SHIFT.to(x)) / self.SCALE.to(x)
             taps = []
             for item in self.layout:
                 if item == "M":
@@ -138,7 +138,7 @@ class LPIPS(torch.nn.Module):
             feats.append(taps)
         total = 0.0
         for lin, a, b in zip(self.lins, *feats):
-            total = total + torch.einsum("bchw,c->bhw", (a - b) ** 2, lin.to(a.dtype)).mean((1, 2))
+            total = total + torch.einsum("bchw,c->bhw", (a - b) ** 2, lin.to(a)).mean((1, 2))
         return total
 
 

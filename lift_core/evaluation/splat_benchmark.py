@@ -68,13 +68,15 @@ def splat_benchmark(scene: GroundTruthScene, test: list[int], settings: Training
     train = [v for v in range(len(scene.images)) if v not in test]
     points, colours = triangulated_points(scene, train)
     gaussians = from_points(points, colours)
+    test_views = [to_view(scene, v) for v in test]
     trainer = Trainer(gaussians, [to_view(scene, v) for v in train], settings, scene_extent(scene.c2w[train, :3, 3]),
-                      eval_views=[to_view(scene, v) for v in test])
+                      eval_views=test_views)
     remaining = None if max_seconds is None else max_seconds - (time.perf_counter() - start)
     result, log = trainer.train(max_seconds=remaining)
     return {"variant": "vanilla", "train_views": len(train), "test_views": len(test), "iterations": trainer.step,
-            **score_views(result, trainer.eval_views, trainer.background),
+            **score_views(result, test_views, torch.tensor(settings.background)),
             "seconds": round(time.perf_counter() - start, 1), "gaussians": len(result), "initial_points": len(points),
+            "device": log["device"],
             "curve": [{"step": e["step"], "seconds": e["seconds"], "psnr": round(e.get("psnr", float("nan")), 3)}
                       for e in log["eval"]]}
 
@@ -105,13 +107,18 @@ def input_view_weight(train_views: int, share: float = PUBLISHED_INPUT_SHARE) ->
     return max(share * (train_views - 1) / (1 - share), 1.0)
 
 
-def ablation_settings(iterations: int, train_views: int, w_distort: float = 0.01) -> TrainingSettings:
-    """The ablation's training settings: `iterations` split in half, vanilla then with the field (the paper: 3k + 14k).
-    The field trains a few hundred iterations here instead of 14k, so at 10x the paper's field learning rates (at 1x it
-    learns only a stamp-independent offset in 400 iterations; docs/splatting.md), and the input view of the
-    `train_views` is drawn as often as in the published code."""
-    half = iterations // 2
-    return TrainingSettings(vanilla_iterations=half, distortion_iterations=half, sh_degree=0, eval_every=10**9,
+def ablation_settings(iterations: int, train_views: int, w_distort: float = 0.01, vanilla_iterations: int | None = None,
+                      device: str = "auto") -> TrainingSettings:
+    """The ablation's training settings: `iterations` in all, `vanilla_iterations` of them vanilla (default half; the
+    paper: 3k of 3k + 14k), then with the field; densifying until the field stage. The field trains a few hundred
+    iterations here instead of 14k, so at 10x the paper's field learning rates (at 1x it learns only a
+    stamp-independent offset in 400 iterations; docs/splatting.md), and the input view of the `train_views` is drawn as
+    often as in the published code."""
+    half = iterations // 2 if vanilla_iterations is None else vanilla_iterations
+    if not 0 < half <= iterations:
+        raise ValueError(f"ablation: vanilla iterations {half} must be in 1..{iterations} (the iterations in all)")
+    return TrainingSettings(vanilla_iterations=half, distortion_iterations=iterations - half, sh_degree=0,
+                            eval_every=10**9, device=device,
                             w_distort=w_distort, lr_field_planes=1.6e-2, lr_field_mlp=1.6e-3, checkpoint_every=10**9,
                             input_view_weight=input_view_weight(train_views),
                             densification={"start": 100, "stop": half, "every": 100, "reset_opacity_every": 10**9},
@@ -143,11 +150,11 @@ class TrueOffsets(torch.nn.Module):
         view, d = self.frames[tuple(stamp.tolist())]
         H, W = view.image.shape[:2]
         c2w, K = view.c2w.double().numpy(), view.K.double().numpy()
-        uv, z = project_points(means.detach().double().numpy(), c2w, K)
+        uv, z = project_points(means.detach().cpu().double().numpy(), c2w, K)
         grid = torch.from_numpy(uv / [W, H] * 2 - 1).float().view(1, -1, 1, 2)     # pixel centres at +0.5
         shift = torch.nn.functional.grid_sample(d, grid, align_corners=False, padding_mode="border")[0, :, :, 0].T
         moved = np.c_[uv - shift.double().numpy(), np.ones(len(uv))] @ np.linalg.inv(K).T * z[:, None]
-        world = torch.from_numpy(moved @ c2w[:3, :3].T + c2w[:3, 3]).to(means.dtype)
+        world = torch.from_numpy(moved @ c2w[:3, :3].T + c2w[:3, 3]).to(means)
         n = len(means)
         return {"position": world - means.detach(), "rotation": means.new_zeros(n, 4),
                 "log_scale": means.new_zeros(n, 3)}
@@ -225,8 +232,9 @@ def synthetic_ablation(scene: AblationScene, settings: TrainingSettings, variant
                           variant, scene.extent, field=field)
         result, _ = trainer.train()
         rows.append({"variant": name, "train_views": len(scene.clean), "test_views": len(scene.test),
-                     "iterations": trainer.step, **score_views(result, scene.test, trainer.background),
-                     "seconds": round(time.perf_counter() - start, 1), "gaussians": len(result)})
+                     "iterations": trainer.step, **score_views(result, scene.test, torch.tensor(variant.background)),
+                     "seconds": round(time.perf_counter() - start, 1), "gaussians": len(result),
+                     "device": trainer.log["device"]})
         if on_row is not None:
             on_row(rows[-1])
     return rows

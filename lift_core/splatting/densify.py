@@ -7,6 +7,7 @@ respect to the 2-D means in pixels, averaged over the iterations in which each G
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import torch
@@ -23,8 +24,11 @@ class DensifyStats:
     max_radius: torch.Tensor  # [N]
 
     @classmethod
-    def zeros(cls, n: int) -> "DensifyStats":
-        return cls(torch.zeros(n), torch.zeros(n), torch.zeros(n))
+    def zeros(cls, n: int, device: torch.device | str = "cpu") -> "DensifyStats":
+        return cls(*(torch.zeros(n, device=device) for _ in range(3)))
+
+    def to(self, device: torch.device | str) -> "DensifyStats":
+        return DensifyStats(self.grad_sum.to(device), self.count.to(device), self.max_radius.to(device))
 
     def accumulate(self, means2d_grad: torch.Tensor, radii: torch.Tensor) -> None:
         """Add one iteration's gradients [N, 2] for the Gaussians it saw (radii [N] > 0)."""
@@ -53,7 +57,7 @@ def densify_and_prune(g: Gaussians, stats: DensifyStats, settings: Densification
         k = settings.split_into
         # split: sample k new centres from each Gaussian's own distribution
         std = g.scales[split].repeat(k, 1)
-        samples = torch.randn(std.shape, generator=generator) * std
+        samples = torch.randn(std.shape, generator=generator).to(std) * std     # drawn on the CPU: same on any device
         R = quat_wxyz_to_rotmat(g.quats[split]).repeat(k, 1, 1)
         new_means = torch.einsum("nij,nj->ni", R, samples) + g.means[split].repeat(k, 1)
         split_new = {
@@ -69,9 +73,10 @@ def densify_and_prune(g: Gaussians, stats: DensifyStats, settings: Densification
             prune |= (stats.max_radius > settings.max_screen_radius) | (largest > 0.1 * scene_extent)
         keep &= ~prune
         keep_clone = clone & keep
-        old = torch.arange(len(g))
+        old = torch.arange(len(g), device=g.means.device)
         parts = {name: [getattr(g, name)[keep], getattr(g, name)[keep_clone], split_new[name]] for name in PARAMS}
-        source = torch.cat([old[keep], torch.full((int(keep_clone.sum()),), -1), torch.full((n_split * k,), -1)])
+        new = torch.full((int(keep_clone.sum()) + n_split * k,), -1, device=old.device)
+        source = torch.cat([old[keep], new])
         out = Gaussians(*(torch.cat(parts[name]) for name in PARAMS), sh_degree=g.sh_degree)
     return out, source
 
@@ -79,8 +84,7 @@ def densify_and_prune(g: Gaussians, stats: DensifyStats, settings: Densification
 def reset_opacity(g: Gaussians, value: float) -> None:
     """Clamp every opacity to at most `value` (3DGS's periodic reset), in place."""
     with torch.no_grad():
-        ceiling = torch.logit(torch.tensor(value))
-        g.opacity_logits.copy_(torch.minimum(g.opacity_logits, ceiling))
+        g.opacity_logits.clamp_(max=math.log(value / (1.0 - value)))
 
 
 def remap_adam_state(optimizer: torch.optim.Optimizer, old_params: list[torch.Tensor], new_params: list[torch.Tensor],

@@ -103,5 +103,5 @@ class DistortionField(torch.nn.Module):
 
 def l_distort(field: DistortionField, means: torch.Tensor) -> torch.Tensor:
     """The paper's L_distort: the offsets at the input view's stamp (0, 0) pulled to zero (mean absolute value)."""
-    offsets = field(means, torch.zeros(2, dtype=means.dtype))
+    offsets = field(means, means.new_zeros(2))
     return sum(o.abs().mean() for o in offsets.values())

@@ -8,6 +8,7 @@ A killed run resumes from its last checkpoint (the full state: Gaussians, field,
 
 from __future__ import annotations
 
+import dataclasses
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
@@ -38,9 +39,10 @@ class TrainView:
 
 
 def render_pose(g: Gaussians, w2c: torch.Tensor, K: torch.Tensor, width: int, height: int,
-                background: torch.Tensor, centre: torch.Tensor, offsets: dict | None = None):
+                background: torch.Tensor, centre: torch.Tensor, offsets: dict | None = None, backend: str = "torch"):
     """Render Gaussians (optionally offset by the distortion field) with world-to-camera `w2c` [4, 4] (it may require
-    grad: the test-pose refinement optimises it); view-dependent colour as seen from camera centre `centre`."""
+    grad: the test-pose refinement optimises it); view-dependent colour as seen from camera centre `centre`;
+    `backend`: the rasterizer's ("torch" on the CPU, "gsplat" on CUDA)."""
     means, quats, log_scales = g.means, g.quats, g.log_scales
     if offsets is not None:
         means = means + offsets["position"]
@@ -48,13 +50,43 @@ def render_pose(g: Gaussians, w2c: torch.Tensor, K: torch.Tensor, width: int, he
         log_scales = log_scales + offsets["log_scale"]
     colors = sh_to_rgb(g.sh, means - centre, g.sh_degree)
     return rasterize(means, quats, torch.exp(log_scales), torch.sigmoid(g.opacity_logits), colors, w2c, K, width,
-                     height, background)
+                     height, background, backend=backend)
 
 
-def render_view(g: Gaussians, view: TrainView, background: torch.Tensor, offsets: dict | None = None):
+def render_view(g: Gaussians, view: TrainView, background: torch.Tensor, offsets: dict | None = None,
+                backend: str = "torch"):
     """Render Gaussians (optionally offset by the distortion field) into a view; returns the rasterizer output."""
     H, W = view.image.shape[:2]
-    return render_pose(g, torch.linalg.inv(view.c2w), view.K, W, H, background, view.c2w[:3, 3], offsets)
+    return render_pose(g, torch.linalg.inv(view.c2w), view.K, W, H, background, view.c2w[:3, 3], offsets, backend)
+
+
+def training_device(setting: str) -> tuple[torch.device, str]:
+    """(device, rasterizer backend) for TrainingSettings.device: "cpu" trains with the torch tile rasterizer, "cuda"
+    with gsplat; "auto" picks cuda when torch sees a GPU and gsplat imports, else cpu."""
+    cuda = torch.cuda.is_available()
+    try:
+        import gsplat  # noqa: F401
+        has_gsplat = True
+    except ImportError:
+        has_gsplat = False
+    if setting == "auto":
+        setting = "cuda" if cuda and has_gsplat else "cpu"
+    if setting == "cpu":
+        return torch.device("cpu"), "torch"
+    if setting != "cuda":
+        raise ValueError(f"training.device {setting!r}: allowed: auto, cpu, cuda")
+    if not cuda:
+        raise ValueError("training.device is 'cuda' but torch sees no CUDA GPU; set training.device to cpu or auto")
+    if not has_gsplat:
+        raise ValueError("training.device is 'cuda' but gsplat is not installed: pip install -e '.[cuda]' (gsplat "
+                         "1.5.3), or set training.device to cpu")
+    return torch.device("cuda"), "gsplat"
+
+
+def view_on(view: TrainView, device: torch.device) -> TrainView:
+    """The view with its tensors on `device`."""
+    moved = {f.name: getattr(view, f.name) for f in dataclasses.fields(view)}
+    return TrainView(**{k: v.to(device) if torch.is_tensor(v) else v for k, v in moved.items()})
 
 
 def scene_extent(centres: np.ndarray, floor: float = 0.0) -> float:
@@ -76,7 +108,8 @@ class Trainer:
     """Trains `gaussians` in place (their tensors become the optimised parameters) on `views`; see the module
     docstring. `checkpoint` is a file path: an existing one is resumed from, and it is rewritten every
     `checkpoint_every` iterations and at the end. `field` replaces the distortion field the settings would build: any
-    module with the same call and `regularisers()` (the ablation benchmark's true offsets)."""
+    module with the same call and `regularisers()` (the ablation benchmark's true offsets). Training runs on
+    `settings.device` (`training_device`); the Gaussians returned are on the CPU."""
 
     def __init__(self, gaussians: Gaussians, views: list[TrainView], settings: TrainingSettings, scene_extent: float,
                  checkpoint: str | Path | None = None, eval_views: list[TrainView] | None = None,
@@ -85,31 +118,39 @@ class Trainer:
         if not views:
             raise ValueError("training needs at least one view")
         self.s = settings
-        self.views = views
-        self.eval_views = eval_views or []
+        self.device, self.backend = training_device(settings.device)
+        self.views = [view_on(v, self.device) for v in views]
+        self.eval_views = [view_on(v, self.device) for v in eval_views or []]
+        # the field's stamp of each view; the one-axis ablation puts the views in order along t_i
+        n = len(self.views)
+        self.stamps = [torch.tensor([2.0 * i / max(n - 1, 1) - 1.0, 0.0], device=self.device)
+                       if settings.one_axis_stamp else v.stamp for i, v in enumerate(self.views)]
         self.extent = scene_extent
         self.checkpoint = Path(checkpoint) if checkpoint else None
-        self.lpips = lpips
+        self.lpips = lpips.to(self.device) if isinstance(lpips, torch.nn.Module) else lpips
         self.progress = progress
         self.g = gaussians
         for name in PARAMS:
-            setattr(self.g, name, torch.nn.Parameter(getattr(self.g, name).detach().clone()))
+            setattr(self.g, name, torch.nn.Parameter(getattr(self.g, name).detach().to(self.device, copy=True)))
         self.g.sh_degree = 0
-        self.background = torch.tensor(settings.background)
+        self.background = torch.tensor(settings.background, device=self.device)
         self.rng = torch.Generator().manual_seed(settings.seed)
         torch.manual_seed(settings.seed)
         uses_field = settings.use_distortion_field and settings.distortion_iterations > 0
         self.field = field if uses_field else None
         if uses_field and field is None:
             self.field = DistortionField(settings.field, field_box(self.g.means.detach()))
+        if self.field is not None:
+            self.field = self.field.to(self.device)
         self.optimizer = self._gaussian_optimizer()
         trainable = self.field is not None and next(self.field.parameters(), None) is not None
         self.field_optimizer = field_optimizer(self.field, settings) if trainable else None
-        self.stats = DensifyStats.zeros(len(self.g))
+        self.stats = DensifyStats.zeros(len(self.g), self.device)
         weights = torch.tensor([settings.input_view_weight if v.is_input else 1.0 for v in views])
         self.view_weights = weights / weights.sum()
         self.step = 0
-        self.log: dict = {"loss": [], "eval": [], "gaussians": [], "nan_skips": 0, "resumed_from": None}
+        self.log: dict = {"loss": [], "eval": [], "gaussians": [], "nan_skips": 0, "resumed_from": None,
+                          "device": str(self.device), "rasterizer": self.backend}
         self.started = time.perf_counter()
         if self.checkpoint is not None and self.checkpoint.is_file():
             self._load()
@@ -154,14 +195,14 @@ class Trainer:
     def _load(self) -> None:
         state = torch.load(self.checkpoint, map_location="cpu", weights_only=True)
         for n in PARAMS:
-            setattr(self.g, n, torch.nn.Parameter(state["gaussians"][n].clone()))
+            setattr(self.g, n, torch.nn.Parameter(state["gaussians"][n].to(self.device, copy=True)))
         self.g.sh_degree = state["sh_degree"]
         self.optimizer = self._gaussian_optimizer()
         self.optimizer.load_state_dict(state["optimizer"])
         if self.field_optimizer is not None and state["field_optimizer"] is not None:
             self.field.load_state_dict(state["field"])
             self.field_optimizer.load_state_dict(state["field_optimizer"])
-        self.stats = DensifyStats(*state["stats"])
+        self.stats = DensifyStats(*state["stats"]).to(self.device)
         self.rng.set_state(state["rng"])
         torch.set_rng_state(state["torch_rng"])
         self.step = state["step"]
@@ -170,19 +211,13 @@ class Trainer:
 
     # --- one iteration --------------------------------------------------------------------------------------------
 
-    def _stamp(self, view: TrainView) -> torch.Tensor:
-        if self.s.one_axis_stamp:
-            # Frame order along one axis; views are found by identity (their tensors make == ambiguous).
-            index = next(i for i, v in enumerate(self.views) if v is view)
-            return torch.tensor([2.0 * index / max(len(self.views) - 1, 1) - 1.0, 0.0])
-        return view.stamp
-
     def _iteration(self) -> dict:
         s = self.s
         distortion_stage = self.field is not None and self.step >= s.vanilla_iterations
-        view = self.views[int(torch.multinomial(self.view_weights, 1, generator=self.rng))]
-        offsets = self.field(self.g.means, self._stamp(view)) if distortion_stage else None
-        out = render_view(self.g, view, self.background, offsets)
+        index = int(torch.multinomial(self.view_weights, 1, generator=self.rng))
+        view = self.views[index]
+        offsets = self.field(self.g.means, self.stamps[index]) if distortion_stage else None
+        out = render_view(self.g, view, self.background, offsets, self.backend)
         out.info.means2d.retain_grad()
         l1 = (out.rgb - view.image).abs().mean()
         loss = (1 - s.lambda_dssim) * l1 + s.lambda_dssim * (1 - ssim(out.rgb, view.image))
@@ -217,7 +252,8 @@ class Trainer:
             return {"loss": loss.item()}
         H, W = view.image.shape[:2]
         if out.info.means2d.grad is not None:
-            self.stats.accumulate(out.info.means2d.grad * torch.tensor([W / 2, H / 2]), out.info.radii)
+            self.stats.accumulate(out.info.means2d.grad * torch.tensor([W / 2, H / 2], device=self.device),
+                                  out.info.radii)
         self._set_position_lr()
         rest = self.g.sh[:, 1:].detach().clone() if self.g.sh_degree > 0 else None
         self.optimizer.step()
@@ -242,7 +278,7 @@ class Trainer:
             for n, p in zip(PARAMS, new):
                 setattr(self.g, n, p)
             remap_adam_state(self.optimizer, old, new, source)
-            self.stats = DensifyStats.zeros(len(self.g))
+            self.stats = DensifyStats.zeros(len(self.g), self.device)
         if step % d.reset_opacity_every == 0:
             reset_opacity(self.g, d.reset_opacity_to)
 
@@ -251,7 +287,8 @@ class Trainer:
         if not self.eval_views:
             return {}
         with torch.no_grad():
-            outs = [render_view(self.g, v, self.background).rgb.clamp(0, 1) for v in self.eval_views]
+            outs = [render_view(self.g, v, self.background, backend=self.backend).rgb.clamp(0, 1)
+                    for v in self.eval_views]
             return {"psnr": float(np.mean([psnr(o, v.image) for o, v in zip(outs, self.eval_views)])),
                     "ssim": float(np.mean([float(ssim(o, v.image)) for o, v in zip(outs, self.eval_views)]))}
 
@@ -283,5 +320,6 @@ class Trainer:
             if self.step % s.checkpoint_every == 0:
                 self.save()
         self.save()
-        canonical = Gaussians(*(getattr(self.g, n).detach().clone() for n in PARAMS), sh_degree=self.g.sh_degree)
+        canonical = Gaussians(*(getattr(self.g, n).detach().to("cpu", copy=True) for n in PARAMS),
+                              sh_degree=self.g.sh_degree)
         return canonical, self.log
