@@ -67,6 +67,8 @@ def to_markdown(report: dict) -> str:
               "fell back to their coarse depth (their monocular map ran opposite to it)."]
     lines += ["", "## Counts", ""] + [f"- {k}: {v}" for k, v in report["counts"].items() if v is not None]
     log = report["training"]
+    if "device" in log:
+        lines += ["", f"Trained on {log['device']} with the {log['rasterizer']} rasterizer."]
     if log.get("loss"):
         lines += ["", "## Training curve", "", "| step | loss | l1 |", "|---|---|---|"]
         lines += [f"| {e['step']} | {e['loss']:.4f} | {e.get('l1', float('nan')):.4f} |" for e in log["loss"]]

@@ -268,7 +268,8 @@ def train(ws: Workspace, image: StageRef, clips: list[StageRef], registration: S
         store.write_array(group, name, getattr(gaussians, name).numpy())
     facts = {"gaussians": len(gaussians), "iterations": int(log["loss"][-1]["step"]) if log["loss"] else 0,
              "resumed_from": log["resumed_from"], "lpips_loss": lpips is not None,
-             "train_views": len(data.views), "held_out_views": len(data.eval_views)}
+             "train_views": len(data.views), "held_out_views": len(data.eval_views),
+             "device": log["device"], "rasterizer": log["rasterizer"]}
     store.mark_complete(group, sh_degree=gaussians.sh_degree, log=_jsonable(log), **facts)
     checkpoint.unlink(missing_ok=True)
     return StageRef(stage="gaussians", key=key, image=image.image, group=group, facts=facts)

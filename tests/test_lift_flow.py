@@ -15,6 +15,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 import pytest
+import torch
 from plyfile import PlyData
 
 from flows.lift import LiftOptions, lift
@@ -58,6 +59,9 @@ def test_first_run_executes_every_stage_and_writes_the_outputs(first):
     assert (out / "sparse/0/images.txt").is_file() and len(list((out / "frames").glob("*.png"))) == 13
     assert len(list((out / "depth").glob("*.png"))) == 2
     md = (out / "report.md").read_text()
+    if not torch.cuda.is_available():
+        assert (report["training"]["device"], report["training"]["rasterizer"]) == ("cpu", "torch")
+        assert "Trained on cpu with the torch rasterizer." in md
     for backend in ("warp", "prior", "flow"):
         assert f"| {backend} | **yes: not the paper's model** |" in md
     assert json.loads((out / "report.json").read_text())["keys"] == report["keys"]
