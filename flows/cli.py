@@ -581,8 +581,9 @@ def build_parser() -> argparse.ArgumentParser:
                    "read at its input-view pixel) or per-frame (independent)")
     p.add_argument("--plan", default="small", help="--synthetic: trajectory preset of the views")
     p.add_argument("--variant", default="distortion-aware", help="--synthetic: clean, vanilla, distortion-aware, "
-                   "no-l-distort, one-axis-stamp, no-depth; or true-offsets (a diagnostic: the distortion stage "
-                   "with the displacement's exact offsets instead of a learned field)")
+                   "no-l-distort, one-axis-stamp, no-depth; or the diagnostics true-offsets (the distortion stage "
+                   "with the displacement's exact offsets instead of a learned field) and anchored-field (offsets "
+                   "exactly zero at the input stamp instead of L_distort)")
     p.add_argument("--w-distort", type=float, default=0.01, help="--synthetic: L_distort weight (the paper's 0.01)")
     p.add_argument("--ablation", action="store_true", help="--synthetic: run every variant, print {\"rows\": [...]}")
     p.add_argument("--size", type=int, help="longest image side (colmap default 384, synthetic 96)")

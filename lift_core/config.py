@@ -268,6 +268,9 @@ class DistortionFieldSettings(Settings):
     stamp_resolution: int = Field(default=25, ge=2, le=1024, description="resolution of the stamp axes")
     features: int = Field(default=32, ge=1, le=256, description="features per plane")
     hidden: int = Field(default=64, ge=4, le=1024, description="width of the MLP")
+    input_anchored: bool = Field(default=False, description="offsets relative to the input stamp, F(x, t) - F(x, 0): "
+                                 "exactly zero at the input view. Not the paper's field (L_distort only pulls them "
+                                 "towards zero there); a diagnostic variant of the ablation benchmark")
 
 
 class DensificationSettings(Settings):

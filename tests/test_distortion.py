@@ -50,6 +50,27 @@ def test_offsets_depend_on_the_stamp_once_planes_and_heads_move_and_l_distort_se
     assert any(g.grad is not None and g.grad.abs().sum() > 0 for g in field.grids[0])
 
 
+def test_an_input_anchored_field_is_exactly_zero_at_the_input_stamp_and_the_plain_field_minus_that_elsewhere():
+    torch.manual_seed(0)
+    settings = DistortionFieldSettings(spatial_resolution=8, stamp_resolution=5, features=4, hidden=8)
+    plain = DistortionField(settings, AABB)
+    with torch.no_grad():
+        for grids in plain.grids:
+            for g in grids:
+                g.mul_(1 + 0.3 * torch.randn_like(g))
+        for head in plain.heads.values():
+            head[-1].weight.normal_(0, 0.5)
+            head[-1].bias.normal_(0, 0.5)
+    anchored = DistortionField(settings.model_copy(update={"input_anchored": True}), AABB)
+    anchored.load_state_dict(plain.state_dict())
+    means = torch.rand(20, 3) * 2 - 1 + torch.tensor([0.0, 0.0, 3.0])
+    assert plain(means, torch.zeros(2))["position"].abs().min() > 0
+    assert all(torch.equal(o, torch.zeros_like(o)) for o in anchored(means, torch.zeros(2)).values())
+    t = torch.tensor([0.7, -0.4])
+    for name, offset in anchored(means, t).items():
+        assert torch.allclose(offset, plain(means, t)[name] - plain(means, torch.zeros(2))[name], atol=1e-6)
+
+
 def test_regularisers_are_named_and_vanish_on_constant_planes():
     field = DistortionField(DistortionFieldSettings(spatial_resolution=8, stamp_resolution=5, features=2, hidden=8,
                                                     layout="published"), AABB)

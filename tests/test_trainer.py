@@ -230,3 +230,15 @@ def test_the_ablation_splits_its_iterations_as_asked_and_densifies_until_the_fie
     assert (paper.vanilla_iterations, paper.distortion_iterations, paper.densification.stop) == (3000, 14000, 3000)
     with pytest.raises(ValueError, match="vanilla iterations 0 must be in 1..800"):
         ablation_settings(800, 91, vanilla_iterations=0)
+
+
+def test_variants_change_only_their_switches_and_field_less_ones_train_vanilla_for_the_whole_budget():
+    from lift_core.evaluation.splat_benchmark import ablation_settings, variant_settings
+
+    base = ablation_settings(800, 91)
+    anchored = variant_settings(base, "anchored-field")
+    assert anchored.field.input_anchored and not anchored.use_l_distort
+    assert anchored.field.model_copy(update={"input_anchored": False}) == base.field
+    vanilla = variant_settings(base, "vanilla")
+    assert (vanilla.vanilla_iterations, vanilla.distortion_iterations, vanilla.use_distortion_field) == (800, 0, False)
+    assert variant_settings(base, "distortion-aware") == base

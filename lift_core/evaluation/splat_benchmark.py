@@ -91,8 +91,11 @@ ABLATION_VARIANTS: dict[str, dict] = {
     "one-axis-stamp": {"one_axis_stamp": True},
     "no-depth": {"use_depth": False},
 }
-# Not part of the paper's table (not run by --ablation): the distortion stage with the true offsets, an upper bound.
-DIAGNOSTIC_VARIANTS: dict[str, dict] = {"true-offsets": {"use_l_distort": False}}
+# Not part of the paper's table (not run by --ablation): the distortion stage with the true offsets, an upper bound;
+# a field whose offsets are exactly zero at the input stamp instead of pulled there by L_distort ("field": settings of
+# the distortion field).
+DIAGNOSTIC_VARIANTS: dict[str, dict] = {"true-offsets": {"use_l_distort": False},
+                                        "anchored-field": {"use_l_distort": False, "field": {"input_anchored": True}}}
 # The published code appends 50 copies of the input view to its 241 training views: the input view is drawn 51 times
 # in 291.
 PUBLISHED_INPUT_SHARE = 51 / 291
@@ -215,17 +218,25 @@ def ablation_scene(seed: int, trajectory: TrajectorySettings, size: int, distort
                          displacements)
 
 
+def variant_settings(settings: TrainingSettings, name: str) -> TrainingSettings:
+    """The training settings of variant `name` (ABLATION_VARIANTS or DIAGNOSTIC_VARIANTS) on the common `settings`:
+    variants without a field train vanilla for the whole budget."""
+    update = dict({**ABLATION_VARIANTS, **DIAGNOSTIC_VARIANTS}[name])
+    if update.get("use_distortion_field") is False:
+        update.update(vanilla_iterations=settings.vanilla_iterations + settings.distortion_iterations,
+                      distortion_iterations=0)
+    if "field" in update:
+        update["field"] = settings.field.model_copy(update=update["field"])
+    return settings.model_copy(update=update)
+
+
 def synthetic_ablation(scene: AblationScene, settings: TrainingSettings, variants: list[str],
                        on_row=None) -> list[dict]:
     """Train each variant (names of ABLATION_VARIANTS or DIAGNOSTIC_VARIANTS) with the same budget; return one
     benchmark row each (`on_row` is called with each row as it is finished)."""
-    total = settings.vanilla_iterations + settings.distortion_iterations
     rows = []
     for name in variants:
-        update = dict({**ABLATION_VARIANTS, **DIAGNOSTIC_VARIANTS}[name])
-        if update.get("use_distortion_field") is False:
-            update.update(vanilla_iterations=total, distortion_iterations=0)
-        variant = settings.model_copy(update=update)
+        variant = variant_settings(settings, name)
         start = time.perf_counter()
         field = TrueOffsets(scene.distorted, scene.displacements) if name == "true-offsets" else None
         trainer = Trainer(from_points(scene.points, scene.colours), scene.clean if name == "clean" else scene.distorted,

@@ -78,9 +78,14 @@ class DistortionField(torch.nn.Module):
         return torch.cat(out, -1)
 
     def forward(self, means: torch.Tensor, stamp: torch.Tensor) -> dict[str, torch.Tensor]:
-        """Offsets {"position": [N, 3], "rotation": [N, 4], "log_scale": [N, 3]} of Gaussians at frame `stamp`."""
+        """Offsets {"position": [N, 3], "rotation": [N, 4], "log_scale": [N, 3]} of Gaussians at frame `stamp`; with
+        `input_anchored`, minus those at the input stamp (0, 0)."""
         h = self.trunk(self.features(means, stamp))
-        return {name: head(h) for name, head in self.heads.items()}
+        offsets = {name: head(h) for name, head in self.heads.items()}
+        if self.settings.input_anchored:
+            h0 = self.trunk(self.features(means, torch.zeros_like(stamp)))
+            offsets = {name: offsets[name] - head(h0) for name, head in self.heads.items()}
+        return offsets
 
     def regularisers(self) -> dict[str, torch.Tensor]:
         """Named plane regularisers: total variation of the spatial planes, smoothness (second difference) along the
