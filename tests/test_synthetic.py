@@ -6,7 +6,15 @@ import pytest
 from lift_core.cameras import c2w_to_w2c, pixel_rays
 from lift_core.config import DistortionSettings, RenderSettings, SceneSettings, TrajectorySettings
 from lift_core.generation import run_plan
-from lift_core.generation.oracle import OracleGenerator, displacement, distort, frame_rng, input_view_pixels
+from lift_core.generation.oracle import (
+    OracleGenerator,
+    corrupted_view,
+    displacement,
+    displacement_margin,
+    distort,
+    frame_rng,
+    input_view_pixels,
+)
 from lift_core.synthetic import default_intrinsics, make_scene, render
 from lift_core.trajectory import plan_trajectory
 
@@ -151,6 +159,41 @@ def test_oracle_attaches_a_scene_coherent_distortion_to_the_surface_seen_from_th
     frames = run_plan(OracleGenerator(scene, RS, distortion), plan, render(scene, np.eye(4), K, RS).rgb, K, seed=0)
     v = plan.clip("left/up").views[-1]                 # a chained clip: its anchor is not the input view
     clean = render(scene, plan.c2w[v], K, RS)
-    anchor = input_view_pixels(clean.depth, plan.c2w[v], K, np.eye(4))
-    assert np.array_equal(frames[v], distort(clean.rgb, plan.stamps[v], distortion, seed=0, anchor=anchor))
+    expected = corrupted_view(scene, plan.c2w[v], K, RS, plan.stamps[v], distortion, 0, np.eye(4))
+    assert np.array_equal(expected.clean.rgb, clean.rgb)
+    assert np.array_equal(frames[v], expected.rgb)
     assert np.abs(frames[v].astype(float) - clean.rgb).mean() > 1.0
+
+
+def test_a_displacement_brings_in_the_scene_beyond_the_border_not_a_mirror_image():
+    scene = make_scene(SceneSettings(seed=1))
+    K = default_intrinsics(RS)
+    c2w = np.eye(4)
+    c2w[0, 3] = 0.3
+    stamp = np.array([0.9, 0.5])
+    settings = DistortionSettings(displacement_px=4.0, coherence="scene")
+    frame = corrupted_view(scene, c2w, K, RS, stamp, settings, 3, np.eye(4))
+    m = displacement_margin(stamp, settings, RS.width, RS.height)
+    assert np.abs(frame.displacement).max() <= m - 1 and m > 1
+    # the frame at x shows the scene at x + d(x), beyond the border too: sample a render wide enough to hold it
+    K_wide = K.copy()
+    K_wide[:2, 2] += 10
+    wide = render(scene, c2w, K_wide, RS.model_copy(update={"width": RS.width + 20, "height": RS.height + 20})).rgb
+    ys, xs = np.mgrid[0:RS.height, 0:RS.width].astype(np.float32)
+    x, y = xs + 10 + frame.displacement[..., 0], ys + 10 + frame.displacement[..., 1]
+    x0, y0 = np.floor(x).astype(int), np.floor(y).astype(int)
+    fx, fy = (x - x0)[..., None], (y - y0)[..., None]
+    w = wide.astype(float)
+    truth = ((1 - fx) * (1 - fy) * w[y0, x0] + fx * (1 - fy) * w[y0, x0 + 1] + (1 - fx) * fy * w[y0 + 1, x0]
+             + fx * fy * w[y0 + 1, x0 + 1])
+    outside = (x < 10) | (x > RS.width + 9) | (y < 10) | (y > RS.height + 9)
+    assert outside.mean() > 0.01
+    assert np.abs(frame.rgb.astype(float) - truth).max() <= 1.0          # rounding to uint8 and cv2's fixed point
+    # without the margin the border is mirrored: wrong where the displacement leaves the frame
+    anchor = input_view_pixels(frame.clean.depth, c2w, K, np.eye(4))
+    mirrored = distort(frame.clean.rgb, stamp, settings, 3, anchor)
+    assert np.abs(mirrored.astype(float) - truth)[outside].mean() > 5 * np.abs(frame.rgb.astype(float) - truth)[
+        outside].mean()
+    assert np.array_equal(mirrored[~outside], frame.rgb[~outside])
+    with pytest.raises(ValueError, match="margin"):
+        distort(frame.clean.rgb, stamp, settings, 3, anchor, margin=RS.width)

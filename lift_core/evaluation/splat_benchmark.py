@@ -180,7 +180,7 @@ class AblationScene:
 def ablation_scene(seed: int, trajectory: TrajectorySettings, size: int, distortion: DistortionSettings,
                    holdout: int = 5) -> AblationScene:
     """Render synthetic scene `seed` along the plan at size x size; see the module docstring."""
-    from lift_core.generation.oracle import displacement, distort, frame_rng, input_view_pixels
+    from lift_core.generation.oracle import corrupted_view
     from lift_core.synthetic import default_intrinsics, make_scene, render
     from lift_core.trajectory import plan_trajectory
 
@@ -191,7 +191,10 @@ def ablation_scene(seed: int, trajectory: TrajectorySettings, size: int, distort
     Kt = torch.from_numpy(K).float()
     clean, distorted, test, depth, c2w_train, images, displacements = [], [], [], [], [], [], []
     for v in range(plan.num_views):
-        view = render(scene, plan.c2w[v], K, settings)
+        held_out = v > 0 and v % holdout == 0
+        frame = None if held_out else corrupted_view(scene, plan.c2w[v], K, settings, plan.stamps[v], distortion, v,
+                                                     plan.c2w[0])
+        view = render(scene, plan.c2w[v], K, settings) if held_out else frame.clean
         c2w = torch.from_numpy(plan.c2w[v]).float()
         stamp = torch.from_numpy(plan.stamps[v]).float()
         true_depth = torch.from_numpy(view.depth).float()
@@ -199,13 +202,12 @@ def ablation_scene(seed: int, trajectory: TrajectorySettings, size: int, distort
         def as_view(rgb, c2w=c2w, stamp=stamp, true_depth=true_depth, is_input=v == 0):
             return TrainView(torch.from_numpy(rgb).float() / 255.0, c2w, Kt, stamp, true_depth, is_input)
 
-        if v > 0 and v % holdout == 0:
+        if held_out:
             test.append(as_view(view.rgb))
             continue
         clean.append(as_view(view.rgb))
-        anchor = input_view_pixels(view.depth, plan.c2w[v], K, plan.c2w[0]) if distortion.coherence == "scene" else None
-        distorted.append(as_view(distort(view.rgb, plan.stamps[v], distortion, seed=v, anchor=anchor)))
-        displacements.append(displacement(plan.stamps[v], distortion, size, size, frame_rng(distortion, v), anchor))
+        distorted.append(as_view(frame.rgb))
+        displacements.append(frame.displacement)
         depth.append(cv2.resize(view.depth, (size // 2, size // 2), interpolation=cv2.INTER_NEAREST))
         c2w_train.append(plan.c2w[v])
         images.append(view.rgb)

@@ -7,6 +7,8 @@ from the input view and exactly zero at stamp (0, 0).
 
 from __future__ import annotations
 
+from dataclasses import dataclass
+
 import cv2
 import numpy as np
 
@@ -35,6 +37,19 @@ def input_view_pixels(depth: np.ndarray, c2w: np.ndarray, K: np.ndarray, input_c
     return np.where(ok, uv - 0.5, own.reshape(-1, 2)).reshape(H, W, 2).astype(np.float32)
 
 
+def _peak(field: np.ndarray) -> float:
+    return max(float(np.linalg.norm(field, axis=-1).max()), 1e-6)
+
+
+def _axis_fields(settings: DistortionSettings, width: int, height: int) -> tuple[np.ndarray, np.ndarray, float]:
+    """The stamp axes' two smooth fields [H, W, 2] (shared by all frames) and the scale at which A alone peaks at
+    displacement_px."""
+    n = settings.displacement_cells + 1
+    axes = np.random.default_rng([settings.seed]).normal(size=(2, n, n, 2)).astype(np.float32)
+    a, b = (cv2.resize(axis, (width, height), interpolation=cv2.INTER_CUBIC) for axis in axes)
+    return a, b, settings.displacement_px / _peak(a)
+
+
 def displacement(stamp: np.ndarray, settings: DistortionSettings, width: int, height: int,
                  rng: np.random.Generator, anchor: np.ndarray | None = None) -> np.ndarray:
     """The geometric part of `distort`: the field d [H, W, 2] in pixels such that the corrupted frame at pixel x shows
@@ -46,39 +61,54 @@ def displacement(stamp: np.ndarray, settings: DistortionSettings, width: int, he
                          "frame's anchor (input_view_pixels of its depth and camera)")
     if settings.displacement_px == 0 or r == 0.0:
         return np.zeros((height, width, 2), np.float32)
-    n = settings.displacement_cells + 1
-
-    def peak(f):
-        return max(float(np.linalg.norm(f, axis=-1).max()), 1e-6)
-
     if settings.coherence in ("stamp", "scene"):
-        # One smooth field per stamp axis, shared by all frames, scaled so that A alone peaks at displacement_px;
-        # "stamp" reads it at the frame's pixel, "scene" at the input-view pixel of the surface the frame shows there.
-        axes = np.random.default_rng([settings.seed]).normal(size=(2, n, n, 2)).astype(np.float32)
-        a, b = (cv2.resize(axis, (width, height), interpolation=cv2.INTER_CUBIC) for axis in axes)
-        scale = settings.displacement_px / peak(a)
+        # One smooth field per stamp axis, shared by all frames; "stamp" reads it at the frame's pixel, "scene" at the
+        # input-view pixel of the surface the frame shows there.
+        a, b, scale = _axis_fields(settings, width, height)
         if settings.coherence == "scene":
             a, b = (cv2.remap(f, anchor[..., 0], anchor[..., 1], cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
                     for f in (a, b))
         return ((stamp[0] * a + stamp[1] * b) * scale).astype(np.float32)
+    n = settings.displacement_cells + 1
     field = cv2.resize(rng.normal(size=(n, n, 2)).astype(np.float32), (width, height), interpolation=cv2.INTER_CUBIC)
-    return field * settings.displacement_px * r / peak(field)
+    return field * settings.displacement_px * r / _peak(field)
+
+
+def displacement_margin(stamp: np.ndarray, settings: DistortionSettings, width: int, height: int) -> int:
+    """Pixels beyond the frame's border that its displacement can bring into view (a bound): `distort` wants the clean
+    frame rendered this much wider on every side."""
+    r = float(np.linalg.norm(stamp))
+    if settings.displacement_px == 0 or r == 0.0:
+        return 0
+    if settings.coherence in ("stamp", "scene"):
+        a, b, scale = _axis_fields(settings, width, height)      # remapping ("scene") cannot exceed the peaks
+        bound = scale * (abs(float(stamp[0])) * _peak(a) + abs(float(stamp[1])) * _peak(b))
+    else:
+        bound = settings.displacement_px * r
+    return int(np.ceil(bound)) + 1
 
 
 def distort(image: np.ndarray, stamp: np.ndarray, settings: DistortionSettings, seed: int,
-            anchor: np.ndarray | None = None) -> np.ndarray:
-    """Return `image` [H, W, 3] uint8 corrupted in proportion to |stamp|; the image itself when |stamp| = 0. `anchor`:
-    as for `displacement`."""
+            anchor: np.ndarray | None = None, margin: int = 0) -> np.ndarray:
+    """Return the frame corrupted in proportion to |stamp|; the frame itself when |stamp| = 0. `image` [H + 2 margin,
+    W + 2 margin, 3] uint8 is the clean frame rendered `margin` pixels wider on every side (`displacement_margin`), so
+    that content the displacement brings in from beyond the border is the scene's (an LVDM shows the scene there, not
+    a mirror image); the result is the inner [H, W, 3] frame. `anchor`: as for `displacement`, for the inner frame."""
+    H, W = image.shape[0] - 2 * margin, image.shape[1] - 2 * margin
+    if H < 1 or W < 1:
+        raise ValueError(f"distort: margin {margin} leaves no frame of the {image.shape[1]}x{image.shape[0]} image")
+    inner = image[margin:margin + H, margin:margin + W]
     r = float(np.linalg.norm(stamp))
     if r == 0.0:
-        return image
-    H, W = image.shape[:2]
+        return inner
     rng = frame_rng(settings, seed)
-    out = image.astype(np.float32)
+    out = inner.astype(np.float32)
     if settings.displacement_px > 0:
         field = displacement(stamp, settings, W, H, rng, anchor)
         xs, ys = np.meshgrid(np.arange(W, dtype=np.float32), np.arange(H, dtype=np.float32))
-        out = cv2.remap(out, xs + field[..., 0], ys + field[..., 1], cv2.INTER_LINEAR, borderMode=cv2.BORDER_REFLECT)
+        # beyond the margin (a too small one) the border is mirrored
+        out = cv2.remap(image.astype(np.float32), xs + margin + field[..., 0], ys + margin + field[..., 1],
+                        cv2.INTER_LINEAR, borderMode=cv2.BORDER_REFLECT)
     if settings.color_shift > 0:
         gain = 1.0 + settings.color_shift * r * rng.normal(size=3)
         offset = 255.0 * 0.5 * settings.color_shift * r * rng.normal(size=3)
@@ -86,6 +116,31 @@ def distort(image: np.ndarray, stamp: np.ndarray, settings: DistortionSettings, 
     if settings.blur_sigma_px * r >= 0.05:
         out = cv2.GaussianBlur(out, (0, 0), settings.blur_sigma_px * r)
     return np.clip(np.round(out), 0, 255).astype(np.uint8)
+
+
+@dataclass
+class CorruptedView:
+    clean: Render               # the true view
+    rgb: np.ndarray             # the frame as the oracle generates it [H, W, 3] uint8
+    displacement: np.ndarray    # its displacement d [H, W, 2] (see `displacement`)
+
+
+def corrupted_view(scene: Scene, c2w: np.ndarray, K: np.ndarray, render_settings: RenderSettings, stamp: np.ndarray,
+                   settings: DistortionSettings, seed: int, input_c2w: np.ndarray) -> CorruptedView:
+    """Render the view at c2w and corrupt it as the frame at `stamp` (frame seed `seed`; the input view at
+    `input_c2w`, with the same K), rendering the content the displacement brings in from beyond the border."""
+    W, H = render_settings.width, render_settings.height
+    clean = render(scene, c2w, K, render_settings)
+    anchor = input_view_pixels(clean.depth, c2w, K, input_c2w) if settings.coherence == "scene" else None
+    d = displacement(stamp, settings, W, H, frame_rng(settings, seed), anchor)
+    m = displacement_margin(stamp, settings, W, H)
+    wide = clean.rgb
+    if m > 0:
+        K_wide = np.array(K, np.float64, copy=True)
+        K_wide[:2, 2] += m
+        wide = render(scene, c2w, K_wide, render_settings.model_copy(update={"width": W + 2 * m,
+                                                                              "height": H + 2 * m})).rgb
+    return CorruptedView(clean, distort(wide, stamp, settings, seed, anchor, m), d)
 
 
 class OracleGenerator:
@@ -99,10 +154,6 @@ class OracleGenerator:
         self.render_settings = render_settings
         self.distortion = distortion or DistortionSettings()
 
-    def render_view(self, c2w: np.ndarray, K: np.ndarray) -> Render:
-        """Return the clean ground-truth render (rgb, depth, mask) at c2w relative to the input view."""
-        return render(self.scene, np.asarray(c2w, dtype=np.float64), K, self.render_settings)
-
     def generate(self, request: ClipRequest) -> np.ndarray:
         H, W = request.anchor.shape[:2]
         if (W, H) != (self.render_settings.width, self.render_settings.height):
@@ -114,9 +165,6 @@ class OracleGenerator:
         input_c2w = np.eye(4)                                   # the input view is the world origin
         for k in range(1, len(request.c2w)):
             c2w = request.anchor_c2w @ request.c2w[k]
-            view = self.render_view(c2w, request.K)
-            anchor = (input_view_pixels(view.depth, c2w, request.K, input_c2w)
-                      if self.distortion.coherence == "scene" else None)
-            frames.append(distort(view.rgb, request.stamps[k], self.distortion, seed=request.seed * 1000 + k,
-                                  anchor=anchor))
+            frames.append(corrupted_view(self.scene, c2w, request.K, self.render_settings, request.stamps[k],
+                                         self.distortion, request.seed * 1000 + k, input_c2w).rgb)
         return np.stack(frames)
