@@ -305,6 +305,10 @@ class TrainingSettings(Settings):
     lr_sh: float = Field(default=2.5e-3, gt=0, description="DC; higher degrees get a twentieth")
     lr_field_planes: float = Field(default=1.6e-3, gt=0)
     lr_field_mlp: float = Field(default=1.6e-4, gt=0)
+    lr_field_final: float = Field(default=0.2, gt=0, le=1, description="the field's learning rates at the last "
+                                  "iteration, as a fraction of lr_field_planes and lr_field_mlp: decayed exponentially "
+                                  "over the distortion stage (the published code's 4DGS schedule, tenfold over 20k "
+                                  "steps, stopped after its 14k: 0.2)")
     lambda_dssim: float = Field(default=0.2, ge=0, le=1, description="RGB loss = (1 - l) L1 + l D-SSIM")
     w_lpips: float = Field(default=0.0, ge=0, description="LPIPS weight (needs the LPIPS weights)")
     w_depth: float = Field(default=0.1, ge=0, description="L1 against the calibrated depth, relative to its mean")

@@ -83,6 +83,27 @@ def test_position_rate_decays_to_its_final_value_and_higher_sh_bands_step_a_twen
     assert lrs["means"] == pytest.approx(settings.lr_means_final * 4.0)
 
 
+
+def test_field_rates_decay_from_their_initial_values_to_the_final_fraction_over_the_distortion_stage():
+    gaussians, view = tiny_problem()
+    view.stamp = torch.tensor([0.5, 0.0])
+    settings = SETTINGS.model_copy(update={"lr_field_final": 0.25})
+    trainer = Trainer(gaussians, [view], settings, scene_extent=4.0)
+
+    def rates():
+        return [g["lr"] for g in trainer.field_optimizer.param_groups]
+
+    trainer.step = settings.vanilla_iterations                    # the first field iteration
+    trainer._iteration()
+    assert rates() == pytest.approx([settings.lr_field_planes, settings.lr_field_mlp])
+    trainer.step = settings.vanilla_iterations + settings.distortion_iterations // 2
+    trainer._iteration()
+    halfway = 0.25 ** ((settings.distortion_iterations // 2) / (settings.distortion_iterations - 1))
+    assert rates() == pytest.approx([settings.lr_field_planes * halfway, settings.lr_field_mlp * halfway])
+    trainer.step = settings.vanilla_iterations + settings.distortion_iterations - 1    # the last
+    trainer._iteration()
+    assert rates() == pytest.approx([settings.lr_field_planes * 0.25, settings.lr_field_mlp * 0.25])
+
 def test_one_axis_stamp_ablation_orders_the_views_along_t_i_and_trains():
     gaussians, view = tiny_problem()
     views = [view, TrainView(view.image, view.c2w, view.K, torch.tensor([0.5, 0.5])),

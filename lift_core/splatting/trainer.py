@@ -99,9 +99,18 @@ def scene_extent(centres: np.ndarray, floor: float = 0.0) -> float:
 def field_optimizer(field: torch.nn.Module, settings: TrainingSettings) -> torch.optim.Adam:
     """Adam over a distortion field: its planes at lr_field_planes, its MLP and heads at lr_field_mlp."""
     return torch.optim.Adam([
-        {"params": [p for n, p in field.named_parameters() if n.startswith("grids")], "lr": settings.lr_field_planes},
-        {"params": [p for n, p in field.named_parameters() if not n.startswith("grids")], "lr": settings.lr_field_mlp},
+        {"params": [p for n, p in field.named_parameters() if n.startswith("grids")], "lr": settings.lr_field_planes,
+         "initial_lr": settings.lr_field_planes},
+        {"params": [p for n, p in field.named_parameters() if not n.startswith("grids")], "lr": settings.lr_field_mlp,
+         "initial_lr": settings.lr_field_mlp},
     ])
+
+
+def field_lr_factor(settings: TrainingSettings, step: int) -> float:
+    """The field's learning rates at `step` as a fraction of their initial ones: an exponential decay from 1 at the
+    first distortion-stage iteration to lr_field_final at the last."""
+    progress = (step - settings.vanilla_iterations) / max(settings.distortion_iterations - 1, 1)
+    return settings.lr_field_final ** min(max(progress, 0.0), 1.0)
 
 
 class Trainer:
@@ -262,6 +271,9 @@ class Trainer:
             with torch.no_grad():
                 self.g.sh[:, 1:] = rest + (self.g.sh[:, 1:] - rest) / 20.0
         if distortion_stage and self.field_optimizer is not None:
+            factor = field_lr_factor(s, self.step)
+            for group in self.field_optimizer.param_groups:
+                group["lr"] = group["initial_lr"] * factor
             self.field_optimizer.step()
         return {"loss": loss.item(), **terms}
 
