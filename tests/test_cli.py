@@ -73,6 +73,11 @@ def test_doctor_reports_backends_and_missing_checkpoints(tmp_path, capsys):
 
     if not torch.cuda.is_available():
         assert rows["rasterizer:gsplat"]["ok"] is False and "needs CUDA" in rows["rasterizer:gsplat"]["why"]
+        assert rows["training:device"] == {"ok": True, "why": "training.device auto: cpu (torch)"}
+        config.write_text("training: {device: cuda}\n")
+        assert main(["doctor", "--config", str(config), "--json"]) == 0
+        row = last_json(capsys)["backends"]["training:device"]
+        assert row["ok"] is False and "set training.device to cpu or auto" in row["why"]
 
 
 def test_scene_lists_resolve_names_files_and_presets(tmp_path):
