@@ -83,7 +83,6 @@ def test_position_rate_decays_to_its_final_value_and_higher_sh_bands_step_a_twen
     assert lrs["means"] == pytest.approx(settings.lr_means_final * 4.0)
 
 
-
 def test_field_rates_decay_from_their_initial_values_to_the_final_fraction_over_the_distortion_stage():
     gaussians, view = tiny_problem()
     view.stamp = torch.tensor([0.5, 0.0])
@@ -103,6 +102,7 @@ def test_field_rates_decay_from_their_initial_values_to_the_final_fraction_over_
     trainer.step = settings.vanilla_iterations + settings.distortion_iterations - 1    # the last
     trainer._iteration()
     assert rates() == pytest.approx([settings.lr_field_planes * 0.25, settings.lr_field_mlp * 0.25])
+
 
 def test_one_axis_stamp_ablation_orders_the_views_along_t_i_and_trains():
     gaussians, view = tiny_problem()

@@ -128,19 +128,17 @@ class CorruptedView:
 def corrupted_view(scene: Scene, c2w: np.ndarray, K: np.ndarray, render_settings: RenderSettings, stamp: np.ndarray,
                    settings: DistortionSettings, seed: int, input_c2w: np.ndarray) -> CorruptedView:
     """Render the view at c2w and corrupt it as the frame at `stamp` (frame seed `seed`; the input view at
-    `input_c2w`, with the same K), rendering the content the displacement brings in from beyond the border."""
+    `input_c2w`, with the same K). The view is rendered once, wide enough for the content the displacement brings in
+    from beyond the border; the clean view is its centre (the same pixels: the renderer casts through K's pixels)."""
     W, H = render_settings.width, render_settings.height
-    clean = render(scene, c2w, K, render_settings)
+    m = displacement_margin(stamp, settings, W, H)
+    K_wide = np.array(K, np.float64, copy=True)
+    K_wide[:2, 2] += m
+    wide = render(scene, c2w, K_wide, render_settings.model_copy(update={"width": W + 2 * m, "height": H + 2 * m}))
+    clean = Render(*(a[m:m + H, m:m + W] for a in (wide.rgb, wide.depth, wide.mask)))
     anchor = input_view_pixels(clean.depth, c2w, K, input_c2w) if settings.coherence == "scene" else None
     d = displacement(stamp, settings, W, H, frame_rng(settings, seed), anchor)
-    m = displacement_margin(stamp, settings, W, H)
-    wide = clean.rgb
-    if m > 0:
-        K_wide = np.array(K, np.float64, copy=True)
-        K_wide[:2, 2] += m
-        wide = render(scene, c2w, K_wide, render_settings.model_copy(update={"width": W + 2 * m,
-                                                                              "height": H + 2 * m})).rgb
-    return CorruptedView(clean, distort(wide, stamp, settings, seed, anchor, m), d)
+    return CorruptedView(clean, distort(wide.rgb, stamp, settings, seed, anchor, m), d)
 
 
 class OracleGenerator:

@@ -106,11 +106,16 @@ def field_optimizer(field: torch.nn.Module, settings: TrainingSettings) -> torch
     ])
 
 
+def exponential_decay(initial: float, final: float, progress: float) -> float:
+    """A learning rate decayed exponentially from `initial` (progress 0) to `final` (progress 1; clamped to [0, 1])."""
+    return initial * (final / initial) ** min(max(progress, 0.0), 1.0)
+
+
 def field_lr_factor(settings: TrainingSettings, step: int) -> float:
     """The field's learning rates at `step` as a fraction of their initial ones: an exponential decay from 1 at the
     first distortion-stage iteration to lr_field_final at the last."""
-    progress = (step - settings.vanilla_iterations) / max(settings.distortion_iterations - 1, 1)
-    return settings.lr_field_final ** min(max(progress, 0.0), 1.0)
+    return exponential_decay(1.0, settings.lr_field_final,
+                             (step - settings.vanilla_iterations) / max(settings.distortion_iterations - 1, 1))
 
 
 class Trainer:
@@ -179,8 +184,8 @@ class Trainer:
     def _set_position_lr(self) -> None:
         """3DGS's exponential decay of the position learning rate from lr_means to lr_means_final over the run."""
         s = self.s
-        progress = min(self.step / max(s.vanilla_iterations + s.distortion_iterations - 1, 1), 1.0)
-        lr = s.lr_means * (s.lr_means_final / s.lr_means) ** progress
+        lr = exponential_decay(s.lr_means, s.lr_means_final,
+                               self.step / max(s.vanilla_iterations + s.distortion_iterations - 1, 1))
         for group in self.optimizer.param_groups:
             if group["name"] == "means":
                 group["lr"] = lr * self.extent
