@@ -314,7 +314,11 @@ class TrainingSettings(Settings):
     w_depth: float = Field(default=0.1, ge=0, description="L1 against the calibrated depth, relative to its mean")
     w_tv: float = Field(default=1e-3, ge=0, description="plane total variation and stamp smoothness")
     w_distort: float = Field(default=0.01, ge=0, description="L_distort: offsets at the input stamp pulled to zero")
-    input_view_weight: float = Field(default=3.0, ge=1, description="sampling weight of the input view")
+    input_view_weight: float = Field(default=3.0, ge=1, description="how often the input view is drawn against "
+                                     "any other view: each epoch holds every view once and the input view this many "
+                                     "times (a fractional part is the chance of one more copy)")
+    batch_views: int = Field(default=1, ge=1, description="views rendered per iteration, their losses averaged "
+                             "(3DGS: 1; the published LiftImage3D code: 2)")
     sh_degree: int = Field(default=3, ge=0, le=3)
     sh_up_every: int = Field(default=1000, ge=1, description="raise the SH degree every this many iterations")
     background: tuple[float, float, float] = (0.0, 0.0, 0.0)

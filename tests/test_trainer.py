@@ -104,6 +104,42 @@ def test_field_rates_decay_from_their_initial_values_to_the_final_fraction_over_
     assert rates() == pytest.approx([settings.lr_field_planes * 0.25, settings.lr_field_mlp * 0.25])
 
 
+def test_views_are_drawn_in_epochs_each_view_once_and_the_input_view_its_weight():
+    gaussians, view = tiny_problem()
+    others = [TrainView(view.image, view.c2w, view.K, torch.tensor([0.1 * k, 0.0])) for k in (1, 2, 3)]
+    trainer = Trainer(gaussians, [view, *others], SETTINGS.model_copy(update={"input_view_weight": 3.0}), 4.0)
+    for _ in range(4):                              # four epochs of 3 + 3 draws, whatever the order
+        drawn = [trainer._next_views()[0] for _ in range(6)]
+        assert sorted(drawn) == [0, 0, 0, 1, 2, 3] and trainer.queue == []
+    trainer = Trainer(gaussians, [view, *others], SETTINGS.model_copy(update={"input_view_weight": 2.25}), 4.0)
+    drawn = [trainer._next_views()[0] for _ in range(4000)]
+    # 1 + 1.25 copies an epoch on average: the input view is 2.25 of 5.25 draws
+    assert drawn.count(0) / len(drawn) == pytest.approx(2.25 / 5.25, abs=0.02)
+    assert all(drawn.count(k) / len(drawn) == pytest.approx(1 / 5.25, abs=0.02) for k in (1, 2, 3))
+
+
+def test_a_batch_of_views_averages_their_losses_and_counts_each_view_for_densification():
+    gaussians, view = tiny_problem()
+    shifted = torch.eye(4)
+    shifted[0, 3] = 0.05
+    second = TrainView(view.image.flip(1), shifted, view.K, depth=view.depth)
+    settings = SETTINGS.model_copy(update={"batch_views": 2, "use_distortion_field": False, "input_view_weight": 1.0})
+    batch = Trainer(gaussians, [view, second], settings, 4.0)
+    single = Trainer(tiny_problem()[0], [view, second], settings, 4.0)     # the same state, to take views one by one
+    losses, grad_norms, seen = [], [], []
+    for index in (0, 1):
+        loss, _, out = single._view_loss(index, distortion_stage=False)
+        loss.backward()
+        losses.append(loss.item())
+        grad_norms.append((out.info.means2d.grad * torch.tensor([16.0, 16.0])).norm(dim=-1) * (out.info.radii > 0))
+        seen.append(out.info.radii > 0)
+    assert batch._iteration()["loss"] == pytest.approx(sum(losses) / 2, rel=1e-6)
+    # each view's gradient as if it were alone (the batch mean undone), and each view counted
+    assert torch.allclose(batch.stats.grad_sum, grad_norms[0] + grad_norms[1], rtol=1e-5, atol=1e-9)
+    assert torch.equal(batch.stats.count, seen[0].float() + seen[1].float())
+    assert (batch.stats.count == 2).any()
+
+
 def test_one_axis_stamp_ablation_orders_the_views_along_t_i_and_trains():
     gaussians, view = tiny_problem()
     views = [view, TrainView(view.image, view.c2w, view.K, torch.tensor([0.5, 0.5])),
@@ -123,7 +159,7 @@ def test_a_killed_run_resumes_from_its_checkpoint(tmp_path):
     gaussians2, _ = tiny_problem()
     second = Trainer(gaussians2, [view], SETTINGS, 4.0, checkpoint=ckpt)
     assert second.step == first.step and second.log["resumed_from"] == first.step
-    assert torch.equal(second.g.means, first.g.means.detach())
+    assert torch.equal(second.g.means, first.g.means.detach()) and second.queue == first.queue
     second.train()
     assert second.step == 50
 

@@ -160,8 +160,7 @@ class Trainer:
         trainable = self.field is not None and next(self.field.parameters(), None) is not None
         self.field_optimizer = field_optimizer(self.field, settings) if trainable else None
         self.stats = DensifyStats.zeros(len(self.g), self.device)
-        weights = torch.tensor([settings.input_view_weight if v.is_input else 1.0 for v in views])
-        self.view_weights = weights / weights.sum()
+        self.queue: list[int] = []          # what is left of the current epoch of views (`_next_views`)
         self.step = 0
         self.log: dict = {"loss": [], "eval": [], "gaussians": [], "nan_skips": 0, "resumed_from": None,
                           "device": str(self.device), "rasterizer": self.backend}
@@ -196,7 +195,7 @@ class Trainer:
                 "field": None if self.field is None else self.field.state_dict(),
                 "field_optimizer": None if self.field_optimizer is None else self.field_optimizer.state_dict(),
                 "stats": (self.stats.grad_sum, self.stats.count, self.stats.max_radius), "rng": self.rng.get_state(),
-                "torch_rng": torch.get_rng_state(), "log": self.log}
+                "torch_rng": torch.get_rng_state(), "queue": list(self.queue), "log": self.log}
 
     def save(self) -> None:
         """Write the full training state atomically (a crash mid-write keeps the previous checkpoint)."""
@@ -219,16 +218,32 @@ class Trainer:
         self.stats = DensifyStats(*state["stats"]).to(self.device)
         self.rng.set_state(state["rng"])
         torch.set_rng_state(state["torch_rng"])
+        self.queue = list(state.get("queue", []))     # checkpoints written before epochs start a fresh one
         self.step = state["step"]
         self.log = state["log"]
         self.log["resumed_from"] = self.step
 
     # --- one iteration --------------------------------------------------------------------------------------------
 
-    def _iteration(self) -> dict:
+    def _next_views(self) -> list[int]:
+        """The next batch_views view indices, drawn without replacement from epochs (as 3DGS and the published code
+        pop a random camera off a stack refilled when empty): an epoch holds every view once and each input view
+        input_view_weight times in all (its fractional part the chance of one more copy), in random order. Every
+        frame is then seen equally often, which independent draws would leave to chance."""
+        batch = []
+        while len(batch) < self.s.batch_views:
+            if not self.queue:
+                extra = self.s.input_view_weight - 1.0
+                copies = int(extra) + int(float(torch.rand((), generator=self.rng)) < extra - int(extra))
+                epoch = [i for i, v in enumerate(self.views) for _ in range(1 + (copies if v.is_input else 0))]
+                self.queue = [epoch[i] for i in torch.randperm(len(epoch), generator=self.rng).tolist()]
+            batch.append(self.queue.pop())
+        return batch
+
+    def _view_loss(self, index: int, distortion_stage: bool) -> tuple[torch.Tensor, dict, object]:
+        """The image and depth loss of view `index` (with the field's offsets in the distortion stage), its terms and
+        the rasterizer output."""
         s = self.s
-        distortion_stage = self.field is not None and self.step >= s.vanilla_iterations
-        index = int(torch.multinomial(self.view_weights, 1, generator=self.rng))
         view = self.views[index]
         offsets = self.field(self.g.means, self.stamps[index]) if distortion_stage else None
         out = render_view(self.g, view, self.background, offsets, self.backend)
@@ -246,6 +261,20 @@ class Trainer:
                 d = ((out.depth - view.depth).abs()[known]).mean() / view.depth[known].mean()
                 loss = loss + s.w_depth * d
                 terms["depth"] = d.item()
+        return loss, terms, out
+
+    def _iteration(self) -> dict:
+        s = self.s
+        distortion_stage = self.field is not None and self.step >= s.vanilla_iterations
+        indices = self._next_views()
+        losses, outs, terms = [], [], {}
+        for index in indices:
+            loss, view_terms, out = self._view_loss(index, distortion_stage)
+            losses.append(loss)
+            outs.append(out)
+            for key, value in view_terms.items():
+                terms[key] = terms.get(key, 0.0) + value / len(indices)
+        loss = torch.stack(losses).mean()
         if distortion_stage:
             reg = self.field.regularisers()
             loss = loss + s.w_tv * (reg["plane_tv"] + reg["stamp_smoothness"])
@@ -264,10 +293,12 @@ class Trainer:
         if not grads_ok:
             self.log["nan_skips"] += 1
             return {"loss": loss.item()}
-        H, W = view.image.shape[:2]
-        if out.info.means2d.grad is not None:
-            self.stats.accumulate(out.info.means2d.grad * torch.tensor([W / 2, H / 2], device=self.device),
-                                  out.info.radii)
+        for index, out in zip(indices, outs):
+            if out.info.means2d.grad is not None:
+                # in pixels, and undoing the batch mean so the thresholds mean what they mean at one view (as gsplat)
+                H, W = self.views[index].image.shape[:2]
+                scale = torch.tensor([W / 2, H / 2], device=self.device) * len(indices)
+                self.stats.accumulate(out.info.means2d.grad * scale, out.info.radii)
         self._set_position_lr()
         rest = self.g.sh[:, 1:].detach().clone() if self.g.sh_degree > 0 else None
         self.optimizer.step()
