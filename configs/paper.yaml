@@ -36,3 +36,6 @@ generation:
     cond_aug: 0.02
     speed: 1.0
     device: cuda
+training:                # the defaults are the paper's (3k vanilla + 14k distortion-aware iterations, its losses)
+  batch_views: 2         # the published code renders 2 views an iteration
+  input_view_weight: 51  # and appends 50 copies of the input view to its 241: drawn 51 times an epoch
