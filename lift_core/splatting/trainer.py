@@ -1,8 +1,9 @@
 """Distortion-aware 3DGS training (paper, stage 4): a vanilla stage on canonical Gaussians, then a stage in which the
 distortion field offsets the Gaussians per generated frame. Only the canonical Gaussians are returned.
 
-Loss per iteration (one view): (1 - l) L1 + l D-SSIM on RGB, + w_lpips LPIPS, + w_depth L1 on depth (where a
-calibrated depth is given, relative to its mean), + w_tv (plane TV + stamp smoothness), + w_distort L_distort.
+Loss of an iteration: the mean over its `batch_views` views of (1 - l) L1 + l D-SSIM on RGB, + w_lpips LPIPS,
++ w_depth L1 on depth (where a calibrated depth is given, relative to its mean); then, once, + w_tv (plane TV + stamp
+smoothness) + w_distort L_distort. Views are drawn in epochs (`Trainer._next_views`).
 A killed run resumes from its last checkpoint (the full state: Gaussians, field, optimisers, step, random state).
 """
 
@@ -267,14 +268,15 @@ class Trainer:
         s = self.s
         distortion_stage = self.field is not None and self.step >= s.vanilla_iterations
         indices = self._next_views()
-        losses, outs, terms = [], [], {}
+        losses, outs, logged = [], [], {}
         for index in indices:
             loss, view_terms, out = self._view_loss(index, distortion_stage)
             losses.append(loss)
             outs.append(out)
             for key, value in view_terms.items():
-                terms[key] = terms.get(key, 0.0) + value / len(indices)
+                logged.setdefault(key, []).append(value)
         loss = torch.stack(losses).mean()
+        terms = {key: float(np.mean(values)) for key, values in logged.items()}     # over the views that have them
         if distortion_stage:
             reg = self.field.regularisers()
             loss = loss + s.w_tv * (reg["plane_tv"] + reg["stamp_smoothness"])
