@@ -23,7 +23,7 @@ from lift_core.evaluation.metrics import psnr, ssim
 from lift_core.splatting.densify import DensifyStats, densify_and_prune, remap_adam_state, reset_opacity
 from lift_core.splatting.distortion import DistortionField, field_box, l_distort
 from lift_core.splatting.gaussians import PARAMS, Gaussians, sh_to_rgb
-from lift_core.splatting.rasterize import rasterize
+from lift_core.splatting.rasterize import RenderOutput, rasterize
 
 
 @dataclass
@@ -241,7 +241,7 @@ class Trainer:
             batch.append(self.queue.pop())
         return batch
 
-    def _view_loss(self, index: int, distortion_stage: bool) -> tuple[torch.Tensor, dict, object]:
+    def _view_loss(self, index: int, distortion_stage: bool) -> tuple[torch.Tensor, dict, RenderOutput]:
         """The image and depth loss of view `index` (with the field's offsets in the distortion stage), its terms and
         the rasterizer output."""
         s = self.s
