@@ -71,6 +71,23 @@ def test_an_input_anchored_field_is_exactly_zero_at_the_input_stamp_and_the_plai
         assert torch.allclose(offset, plain(means, t)[name] - plain(means, torch.zeros(2))[name], atol=1e-6)
 
 
+def test_features_at_several_stamps_are_those_at_each_stamp():
+    torch.manual_seed(0)
+    field = DistortionField(DistortionFieldSettings(spatial_resolution=8, stamp_resolution=5, features=4, hidden=8,
+                                                    layout="published"), AABB)
+    with torch.no_grad():
+        for grids in field.grids:
+            for g in grids:
+                g.mul_(1 + 0.3 * torch.randn_like(g))
+    means = torch.rand(20, 3) * 2 - 1 + torch.tensor([0.0, 0.0, 3.0])
+    stamps = torch.tensor([[0.7, -0.4], [0.0, 0.0], [-1.0, 0.5]])
+    together = field.features(means, stamps)
+    assert together.shape == (3, 20, 4 * 2)
+    for stamp, features in zip(stamps, together):
+        assert torch.equal(features, field.features(means, stamp))
+    assert (together[0] - together[2]).abs().max() > 1e-3
+
+
 def test_regularisers_are_named_and_vanish_on_constant_planes():
     field = DistortionField(DistortionFieldSettings(spatial_resolution=8, stamp_resolution=5, features=2, hidden=8,
                                                     layout="published"), AABB)

@@ -63,29 +63,35 @@ class DistortionField(torch.nn.Module):
             torch.nn.init.zeros_(head[-1].weight)
             torch.nn.init.zeros_(head[-1].bias)
 
-    def features(self, means: torch.Tensor, stamp: torch.Tensor) -> torch.Tensor:
-        """K-Planes features [N, F * scales] of points means [N, 3] at one frame stamp [2]."""
+    def features(self, means: torch.Tensor, stamps: torch.Tensor) -> torch.Tensor:
+        """K-Planes features of points means [N, 3] at one frame stamp [2] ([N, F * scales]) or at several [S, 2]
+        ([S, N, F * scales]); the spatial planes are sampled once for all the stamps."""
+        single = stamps.dim() == 1
+        stamps = stamps.to(means.dtype).reshape(-1, 2)
+        S, N = len(stamps), len(means)
         xyz = 2.0 * (means - self.aabb[0]) / (self.aabb[1] - self.aabb[0]).clamp_min(1e-8) - 1.0
-        coords = torch.cat([xyz, stamp.to(means.dtype).expand(len(means), 2)], -1)             # [N, 5]
+        coords = torch.cat([xyz.expand(S, N, 3), stamps[:, None].expand(S, N, 2)], -1)        # [S, N, 5]
         out = []
         for grids in self.grids:
             f = 1.0
             for (a, b), grid in zip(self.planes, grids):
-                uv = coords[:, [AXES.index(a), AXES.index(b)]].view(1, -1, 1, 2)
+                on_stamp = a.startswith("t") or b.startswith("t")
+                uv = coords[:S if on_stamp else 1][..., [AXES.index(a), AXES.index(b)]].reshape(1, -1, 1, 2)
                 sampled = F.grid_sample(grid, uv, mode="bilinear", padding_mode="border", align_corners=True)
-                f = f * sampled[0, :, :, 0].T                                                     # [N, F]
-            out.append(f)
-        return torch.cat(out, -1)
+                f = f * sampled[0, :, :, 0].T.reshape(-1, N, grid.shape[1])                       # [S or 1, N, F]
+            out.append(f.expand(S, N, -1))
+        features = torch.cat(out, -1)
+        return features[0] if single else features
 
     def forward(self, means: torch.Tensor, stamp: torch.Tensor) -> dict[str, torch.Tensor]:
         """Offsets {"position": [N, 3], "rotation": [N, 4], "log_scale": [N, 3]} of Gaussians at frame `stamp`; with
         `input_anchored`, minus those at the input stamp (0, 0)."""
-        h = self.trunk(self.features(means, stamp))
+        if not self.settings.input_anchored:
+            h = self.trunk(self.features(means, stamp))
+            return {name: head(h) for name, head in self.heads.items()}
+        h = self.trunk(self.features(means, torch.stack([stamp.to(means.dtype), means.new_zeros(2)])))
         offsets = {name: head(h) for name, head in self.heads.items()}
-        if self.settings.input_anchored:
-            h0 = self.trunk(self.features(means, torch.zeros_like(stamp)))
-            offsets = {name: offsets[name] - head(h0) for name, head in self.heads.items()}
-        return offsets
+        return {name: o[0] - o[1] for name, o in offsets.items()}
 
     def regularisers(self) -> dict[str, torch.Tensor]:
         """Named plane regularisers: total variation of the spatial planes, smoothness (second difference) along the
