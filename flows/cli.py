@@ -244,8 +244,12 @@ def cmd_bench_splat(args) -> int:
     except ValueError as exc:
         raise UsageError(f"--iterations/--vanilla-iterations: {exc}") from exc
 
+    if args.gaussian_scene:
+        scene = SB.gaussian_scene(scene, settings, distortion)
+
     def log_row(row):
         row["distortion_px"] = args.distortion
+        row["scene"] = "gaussians" if args.gaussian_scene else "analytic"
         print(json.dumps(row), file=sys.stderr, flush=True)
 
     rows = SB.synthetic_ablation(scene, settings, variants, on_row=log_row)
@@ -582,9 +586,13 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--plan", default="small", help="--synthetic: trajectory preset of the views")
     p.add_argument("--variant", default="distortion-aware", help="--synthetic: clean, vanilla, distortion-aware, "
                    "no-l-distort, one-axis-stamp, no-depth; or the diagnostics true-offsets (the distortion stage "
-                   "with the displacement's exact offsets instead of a learned field) and anchored-field (offsets "
+                   "with the distortion's exact offsets instead of a learned field) and anchored-field (offsets "
                    "exactly zero at the input stamp instead of L_distort)")
     p.add_argument("--w-distort", type=float, default=0.01, help="--synthetic: L_distort weight (the paper's 0.01)")
+    p.add_argument("--gaussian-scene", action="store_true", help="--synthetic: the ground truth is the Gaussians "
+                   "the clean variant trains, and the training frames are their renders deformed in 3-D by offsets "
+                   "linear in the stamp (--distortion px at stamp distance 1, seen from the input view): exactly "
+                   "the distortion field's form; --coherence then only shapes the discarded image-space frames")
     p.add_argument("--ablation", action="store_true", help="--synthetic: run every variant, print {\"rows\": [...]}")
     p.add_argument("--size", type=int, help="longest image side (colmap default 384, synthetic 96)")
     p.add_argument("--iterations", type=int, help="iterations (colmap: cap, default unbounded; synthetic: 1200, "

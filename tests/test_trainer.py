@@ -226,6 +226,49 @@ def test_true_offsets_move_each_gaussian_to_where_the_corrupted_frame_shows_it()
         TrueOffsets([view, view], [d, -d])
 
 
+def test_the_scene_deformation_moves_points_by_the_axis_fields_seen_from_the_input_view_linearly_in_the_stamp():
+    from lift_core.cameras import project_points
+    from lift_core.evaluation.splat_benchmark import SceneDeformation
+
+    W, H = 40, 30
+    K = np.array([[50.0, 0, 20.0], [0, 50.0, 15.0], [0, 0, 1]])
+    angle = 0.3
+    c2w = np.eye(4)
+    c2w[:3, :3] = [[np.cos(angle), 0, np.sin(angle)], [0, 1, 0], [-np.sin(angle), 0, np.cos(angle)]]
+    c2w[:3, 3] = [0.3, -0.2, 0.1]
+    xs = np.arange(W, dtype=np.float32)[None].repeat(H, 0)
+    fields = np.stack([0.1 * xs, np.full((H, W), -1.0), np.full((H, W), 0.5), 0.05 * xs], -1)   # A, B in pixels
+    depth = np.array([3.0, 4.0, 2.5])
+    pixels = np.array([[10.5, 8.5], [25.5, 20.5], [30.5, 5.5]])         # pixel centres: bilinear reads them exactly
+    cam = np.c_[(pixels - K[:2, 2]) / 50.0, np.ones(3)] * depth[:, None]
+    means = torch.from_numpy(cam @ c2w[:3, :3].T + c2w[:3, 3]).float()
+    deformation = SceneDeformation(fields, c2w, K)
+    t = torch.tensor([0.5, -0.4])
+    moved = means + deformation(means, t)["position"]
+    uv, z = project_points(moved.double().numpy(), c2w, K)
+    col = (pixels[:, 0] - 0.5).astype(int)
+    expected = 0.5 * np.c_[0.1 * col, np.full(3, -1.0)] - 0.4 * np.c_[np.full(3, 0.5), 0.05 * col]
+    assert np.allclose(uv - pixels, expected, atol=1e-4) and np.allclose(z, depth, atol=1e-5)
+    assert deformation(means, torch.zeros(2))["position"].abs().max() == 0
+    twice = deformation(means, 2 * t)["position"]
+    assert torch.allclose(twice, 2 * deformation(means, t)["position"], atol=1e-6)
+
+
+def test_on_the_gaussian_scene_the_exact_deformation_recovers_most_of_what_the_distortion_costs(capsys):
+    from flows.cli import main
+
+    args = ["bench", "splat", "--synthetic", "0", "--plan", "tiny", "--size", "48", "--iterations", "60",
+            "--distortion", "6", "--gaussian-scene", "--json"]
+    psnr = {}
+    for variant in ("clean", "vanilla", "true-offsets"):
+        assert main([*args, "--variant", variant]) == 0
+        row = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+        assert row["scene"] == "gaussians" and row["variant"] == variant
+        psnr[variant] = row["psnr"]
+    # measured: 48.5, 36.6 and 42.5 dB
+    assert psnr["clean"] > psnr["vanilla"] + 6 and psnr["true-offsets"] > psnr["vanilla"] + 3
+
+
 def test_a_given_field_replaces_the_learned_one_and_a_parameterless_one_trains():
     from lift_core.evaluation.splat_benchmark import TrueOffsets
 

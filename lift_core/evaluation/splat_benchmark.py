@@ -9,16 +9,20 @@
   depth supervision (the true z-depth of each training pose) and the iteration budget. A diagnostic variant,
   `true-offsets`, trains the distortion stage with the displacement's exact offsets (`TrueOffsets`) instead of a
   learned field: the most a perfect field could recover in the same budget.
+- The same ablation on a Gaussian scene (`gaussian_scene`): the Gaussians trained on the clean frames are the ground
+  truth, and the training frames are their renders deformed in 3-D by `SceneDeformation`, offsets linear in the stamp:
+  a distortion exactly of the form the distortion field models, which the image-space displacement is not.
 """
 
 from __future__ import annotations
 
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import cv2
 import numpy as np
 import torch
+import torch.nn.functional as F
 
 from lift_core.alignment import merge_point_cloud
 from lift_core.cameras import project_points, scale_intrinsics
@@ -174,7 +178,7 @@ class AblationScene:
     points: np.ndarray
     colours: np.ndarray
     extent: float
-    displacements: list[np.ndarray]     # each distorted frame's displacement d [H, W, 2] (for `TrueOffsets`)
+    true_field: torch.nn.Module     # the distortion's exact offsets, in the distortion field's call (`TrueOffsets`)
 
 
 def ablation_scene(seed: int, trajectory: TrajectorySettings, size: int, distortion: DistortionSettings,
@@ -217,7 +221,67 @@ def ablation_scene(seed: int, trajectory: TrajectorySettings, size: int, distort
     points, colours = merge_point_cloud(np.stack(images), np.stack(c2w_train), K_half, depth,
                                         np.ones_like(depth), 0.5, 0.03 * median)
     return AblationScene(clean, distorted, test, points, colours, scene_extent(plan.c2w[:, :3, 3], 0.1 * median),
-                         displacements)
+                         TrueOffsets(distorted, displacements))
+
+
+class SceneDeformation(torch.nn.Module):
+    """A 3-D distortion of a scene in the distortion field's call: at stamp t every point X moves by t_i a(X) +
+    t_j b(X), where a and b are the input view's two pixel fields (`oracle.axis_fields`, as coherence "scene" uses
+    them) read where X projects in the input view and lifted to world offsets parallel to the input image plane at X's
+    depth there. Seen from the input camera a point moves by exactly t_i A + t_j B pixels; seen from the others by the
+    same 3-D offset. Zero at the input stamp, linear in the stamp, the same for every camera: a field of exactly the
+    form the distortion field models (a diagnostic ground truth, not a method)."""
+
+    def __init__(self, fields: np.ndarray, input_c2w: np.ndarray, K: np.ndarray):
+        """fields: [H, W, 4] the two axis fields in pixels (A then B) over the input view; input_c2w, K: its camera."""
+        super().__init__()
+        self.fields = torch.from_numpy(np.ascontiguousarray(fields, np.float32)).permute(2, 0, 1)[None]
+        self.c2w = np.asarray(input_c2w, np.float64)
+        self.K = np.asarray(K, np.float64)
+
+    def forward(self, means: torch.Tensor, stamp: torch.Tensor) -> dict[str, torch.Tensor]:
+        H, W = self.fields.shape[2:]
+        uv, z = project_points(means.detach().cpu().double().numpy(), self.c2w, self.K)
+        grid = torch.from_numpy(uv / [W, H] * 2 - 1).float().view(1, -1, 1, 2)     # pixel centres at +0.5
+        ab = F.grid_sample(self.fields, grid, align_corners=False, padding_mode="border")[0, :, :, 0].T.double()
+        t = stamp.detach().cpu().double()
+        d = t[0] * ab[:, :2] + t[1] * ab[:, 2:]                                       # pixels in the input view
+        depth = torch.from_numpy(np.clip(z, 1e-6, None))[:, None]
+        cam = torch.cat([d[:, :1] / self.K[0, 0], d[:, 1:] / self.K[1, 1], torch.zeros_like(depth)], 1) * depth
+        n = len(means)
+        return {"position": (cam @ torch.from_numpy(self.c2w[:3, :3]).T).to(means), "rotation": means.new_zeros(n, 4),
+                "log_scale": means.new_zeros(n, 3)}
+
+    def regularisers(self) -> dict[str, torch.Tensor]:
+        return {"plane_tv": torch.zeros(()), "stamp_smoothness": torch.zeros(())}
+
+
+def gaussian_scene(scene: AblationScene, settings: TrainingSettings, distortion: DistortionSettings) -> AblationScene:
+    """The ablation on a Gaussian ground truth: the Gaussians the `clean` variant trains on `scene` are the scene; its
+    clean, distorted and held-out views are their renders at the same poses, the distorted ones deformed by
+    `SceneDeformation` (`distortion`: displacement_px, displacement_cells and seed of its two fields). Depth
+    supervision stays the clean renders' depth, as in `ablation_scene`."""
+    from lift_core.generation.oracle import axis_fields
+
+    truth, _ = Trainer(from_points(scene.points, scene.colours), scene.clean, variant_settings(settings, "clean"),
+                       scene.extent).train()
+    view = next(v for v in scene.clean if v.is_input)
+    H, W = view.image.shape[:2]
+    a, b, scale = axis_fields(distortion, W, H)
+    deformation = SceneDeformation(np.concatenate([a, b], -1) * scale, view.c2w.double().numpy(),
+                                   view.K.double().numpy())
+    background = torch.tensor(settings.background)
+
+    def rendered(v: TrainView, offsets: dict | None = None, depth: torch.Tensor | None = None) -> TrainView:
+        out = render_view(truth, v, background, offsets)
+        own = torch.where(out.alpha > 0.5, out.depth, torch.zeros_like(out.depth))
+        return replace(v, image=out.rgb.clamp(0, 1), depth=own if depth is None else depth)
+
+    with torch.no_grad():
+        clean = [rendered(v) for v in scene.clean]
+        distorted = [rendered(v, deformation(truth.means, v.stamp), c.depth) for v, c in zip(scene.clean, clean)]
+        test = [rendered(v) for v in scene.test]
+    return AblationScene(clean, distorted, test, scene.points, scene.colours, scene.extent, deformation)
 
 
 def variant_settings(settings: TrainingSettings, name: str) -> TrainingSettings:
@@ -240,7 +304,7 @@ def synthetic_ablation(scene: AblationScene, settings: TrainingSettings, variant
     for name in variants:
         variant = variant_settings(settings, name)
         start = time.perf_counter()
-        field = TrueOffsets(scene.distorted, scene.displacements) if name == "true-offsets" else None
+        field = scene.true_field if name == "true-offsets" else None
         trainer = Trainer(from_points(scene.points, scene.colours), scene.clean if name == "clean" else scene.distorted,
                           variant, scene.extent, field=field)
         result, _ = trainer.train()

@@ -41,7 +41,7 @@ def _peak(field: np.ndarray) -> float:
     return max(float(np.linalg.norm(field, axis=-1).max()), 1e-6)
 
 
-def _axis_fields(settings: DistortionSettings, width: int, height: int) -> tuple[np.ndarray, np.ndarray, float]:
+def axis_fields(settings: DistortionSettings, width: int, height: int) -> tuple[np.ndarray, np.ndarray, float]:
     """The stamp axes' two smooth fields [H, W, 2] (shared by all frames) and the scale at which A alone peaks at
     displacement_px."""
     n = settings.displacement_cells + 1
@@ -64,7 +64,7 @@ def displacement(stamp: np.ndarray, settings: DistortionSettings, width: int, he
     if settings.coherence in ("stamp", "scene"):
         # One smooth field per stamp axis, shared by all frames; "stamp" reads it at the frame's pixel, "scene" at the
         # input-view pixel of the surface the frame shows there.
-        a, b, scale = _axis_fields(settings, width, height)
+        a, b, scale = axis_fields(settings, width, height)
         if settings.coherence == "scene":
             a, b = (cv2.remap(f, anchor[..., 0], anchor[..., 1], cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
                     for f in (a, b))
@@ -81,7 +81,7 @@ def displacement_margin(stamp: np.ndarray, settings: DistortionSettings, width: 
     if settings.displacement_px == 0 or r == 0.0:
         return 0
     if settings.coherence in ("stamp", "scene"):
-        a, b, scale = _axis_fields(settings, width, height)      # remapping ("scene") cannot exceed the peaks
+        a, b, scale = axis_fields(settings, width, height)      # remapping ("scene") cannot exceed the peaks
         bound = scale * (abs(float(stamp[0])) * _peak(a) + abs(float(stamp[1])) * _peak(b))
     else:
         bound = settings.displacement_px * r

@@ -24,7 +24,7 @@ import torch
 
 from lift_core.cameras import in_image, project_points
 from lift_core.config import DistortionSettings, TrajectorySettings
-from lift_core.evaluation.splat_benchmark import TrueOffsets, ablation_scene, ablation_settings
+from lift_core.evaluation.splat_benchmark import ablation_scene, ablation_settings
 from lift_core.splatting.distortion import DistortionField, field_box
 from lift_core.splatting.trainer import field_optimizer
 
@@ -71,7 +71,7 @@ def main() -> None:
     torch.manual_seed(0)
     scene = ablation_scene(0, TrajectorySettings.model_validate({"preset": "small"}), args.size,
                            DistortionSettings(displacement_px=args.distortion, coherence=args.coherence))
-    true = TrueOffsets(scene.distorted, scene.displacements)
+    true = scene.true_field
     points = torch.from_numpy(scene.points).float()
     means = points[torch.randperm(len(points))[:args.points]]
     masks = torch.stack([seen(v, means) for v in scene.distorted])
