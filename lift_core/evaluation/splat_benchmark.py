@@ -133,7 +133,23 @@ def ablation_settings(iterations: int, train_views: int, w_distort: float = 0.01
                                    "features": 16, "hidden": 32})
 
 
-class TrueOffsets(torch.nn.Module):
+def read_at_pixels(field: torch.Tensor, uv: np.ndarray) -> torch.Tensor:
+    """Bilinear values [N, C] of a pixel field [1, C, H, W] at image points uv [N, 2] (pixel centres at +0.5; beyond
+    the border, the border's values)."""
+    H, W = field.shape[2:]
+    grid = torch.from_numpy(uv / [W, H] * 2 - 1).float().view(1, -1, 1, 2)
+    return F.grid_sample(field, grid, align_corners=False, padding_mode="border")[0, :, :, 0].T
+
+
+class ExactOffsets(torch.nn.Module):
+    """A distortion's exact offsets in the distortion field's call, in place of a learned field: nothing to learn,
+    nothing to regularise."""
+
+    def regularisers(self) -> dict[str, torch.Tensor]:
+        return {"plane_tv": torch.zeros(()), "stamp_smoothness": torch.zeros(())}
+
+
+class TrueOffsets(ExactOffsets):
     """The exact per-frame position offsets of the benchmark's displacement, in place of a learned distortion field (a
     diagnostic, not a method). A Gaussian whose mean projects to pixel u of a frame moves, at the same camera depth, to
     u - d(u), where the corrupted frame shows it (d: that frame's displacement, `generation.oracle.displacement`).
@@ -155,19 +171,14 @@ class TrueOffsets(torch.nn.Module):
 
     def forward(self, means: torch.Tensor, stamp: torch.Tensor) -> dict[str, torch.Tensor]:
         view, d = self.frames[tuple(stamp.tolist())]
-        H, W = view.image.shape[:2]
         c2w, K = view.c2w.double().numpy(), view.K.double().numpy()
         uv, z = project_points(means.detach().cpu().double().numpy(), c2w, K)
-        grid = torch.from_numpy(uv / [W, H] * 2 - 1).float().view(1, -1, 1, 2)     # pixel centres at +0.5
-        shift = torch.nn.functional.grid_sample(d, grid, align_corners=False, padding_mode="border")[0, :, :, 0].T
+        shift = read_at_pixels(d, uv)
         moved = np.c_[uv - shift.double().numpy(), np.ones(len(uv))] @ np.linalg.inv(K).T * z[:, None]
         world = torch.from_numpy(moved @ c2w[:3, :3].T + c2w[:3, 3]).to(means)
         n = len(means)
         return {"position": world - means.detach(), "rotation": means.new_zeros(n, 4),
                 "log_scale": means.new_zeros(n, 3)}
-
-    def regularisers(self) -> dict[str, torch.Tensor]:
-        return {"plane_tv": torch.zeros(()), "stamp_smoothness": torch.zeros(())}
 
 
 @dataclass
@@ -178,7 +189,8 @@ class AblationScene:
     points: np.ndarray
     colours: np.ndarray
     extent: float
-    true_field: torch.nn.Module     # the distortion's exact offsets, in the distortion field's call (`TrueOffsets`)
+    true_field: torch.nn.Module     # the distortion's exact offsets in the field's call (`TrueOffsets`,
+                                    # or `SceneDeformation` on a Gaussian scene)
 
 
 def ablation_scene(seed: int, trajectory: TrajectorySettings, size: int, distortion: DistortionSettings,
@@ -224,7 +236,7 @@ def ablation_scene(seed: int, trajectory: TrajectorySettings, size: int, distort
                          TrueOffsets(distorted, displacements))
 
 
-class SceneDeformation(torch.nn.Module):
+class SceneDeformation(ExactOffsets):
     """A 3-D distortion of a scene in the distortion field's call: at stamp t every point X moves by t_i a(X) +
     t_j b(X), where a and b are the input view's two pixel fields (`oracle.axis_fields`, as coherence "scene" uses
     them) read where X projects in the input view and lifted to world offsets parallel to the input image plane at X's
@@ -240,10 +252,8 @@ class SceneDeformation(torch.nn.Module):
         self.K = np.asarray(K, np.float64)
 
     def forward(self, means: torch.Tensor, stamp: torch.Tensor) -> dict[str, torch.Tensor]:
-        H, W = self.fields.shape[2:]
         uv, z = project_points(means.detach().cpu().double().numpy(), self.c2w, self.K)
-        grid = torch.from_numpy(uv / [W, H] * 2 - 1).float().view(1, -1, 1, 2)     # pixel centres at +0.5
-        ab = F.grid_sample(self.fields, grid, align_corners=False, padding_mode="border")[0, :, :, 0].T.double()
+        ab = read_at_pixels(self.fields, uv).double()
         t = stamp.detach().cpu().double()
         d = t[0] * ab[:, :2] + t[1] * ab[:, 2:]                                       # pixels in the input view
         depth = torch.from_numpy(np.clip(z, 1e-6, None))[:, None]
@@ -251,9 +261,6 @@ class SceneDeformation(torch.nn.Module):
         n = len(means)
         return {"position": (cam @ torch.from_numpy(self.c2w[:3, :3]).T).to(means), "rotation": means.new_zeros(n, 4),
                 "log_scale": means.new_zeros(n, 3)}
-
-    def regularisers(self) -> dict[str, torch.Tensor]:
-        return {"plane_tv": torch.zeros(()), "stamp_smoothness": torch.zeros(())}
 
 
 def gaussian_scene(scene: AblationScene, settings: TrainingSettings, distortion: DistortionSettings) -> AblationScene:
