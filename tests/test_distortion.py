@@ -1,5 +1,6 @@
 """The K-Planes distortion field: layouts, start at the canonical scene, regularisers, L_distort."""
 
+import pytest
 import torch
 
 from lift_core.config import DistortionFieldSettings
@@ -34,7 +35,7 @@ def test_offsets_depend_on_the_stamp_once_planes_and_heads_move_and_l_distort_se
     field = DistortionField(DistortionFieldSettings(spatial_resolution=8, stamp_resolution=5, features=4, hidden=8),
                             AABB)
     means = torch.rand(20, 3) * 2 - 1 + torch.tensor([0.0, 0.0, 3.0])
-    assert l_distort(field, means) == 0
+    assert l_distort(field(means, torch.zeros(2))) == 0
     with torch.no_grad():                         # what training does to the planes and the heads' last layers
         for grids in field.grids:
             for g in grids:
@@ -44,7 +45,7 @@ def test_offsets_depend_on_the_stamp_once_planes_and_heads_move_and_l_distort_se
     a = field(means, torch.tensor([1.0, 0.0]))["position"]
     b = field(means, torch.tensor([-1.0, 0.5]))["position"]
     assert (a - b).abs().mean() > 1e-3
-    loss = l_distort(field, means)
+    loss = l_distort(field(means, torch.zeros(2)))
     loss.backward()
     assert loss > 0 and field.heads["position"][-1].weight.grad.abs().sum() > 0
     assert any(g.grad is not None and g.grad.abs().sum() > 0 for g in field.grids[0])
@@ -86,6 +87,28 @@ def test_features_at_several_stamps_are_those_at_each_stamp():
     for stamp, features in zip(stamps, together):
         assert torch.equal(features, field.features(means, stamp))
     assert (together[0] - together[2]).abs().max() > 1e-3
+
+
+@pytest.mark.parametrize("anchored", [False, True])
+def test_offsets_at_several_stamps_are_those_at_each_stamp(anchored):
+    torch.manual_seed(0)
+    field = DistortionField(DistortionFieldSettings(spatial_resolution=8, stamp_resolution=5, features=4, hidden=8,
+                                                    input_anchored=anchored), AABB)
+    with torch.no_grad():
+        for grids in field.grids:
+            for g in grids:
+                g.mul_(1 + 0.3 * torch.randn_like(g))
+        for head in field.heads.values():
+            head[-1].weight.normal_(0, 0.5)
+    means = torch.rand(20, 3) * 2 - 1 + torch.tensor([0.0, 0.0, 3.0])
+    stamps = torch.tensor([[0.7, -0.4], [0.0, 0.0], [-1.0, 0.5]])
+    together = field(means, stamps)
+    for name, dim in (("position", 3), ("rotation", 4), ("log_scale", 3)):
+        assert together[name].shape == (3, 20, dim)
+        for stamp, offsets in zip(stamps, together[name]):
+            assert torch.allclose(offsets, field(means, stamp)[name], atol=1e-6)
+        assert (together[name][0] - together[name][2]).abs().max() > 1e-3
+    assert (together["position"][1].abs().max() == 0) == anchored
 
 
 def test_regularisers_are_named_and_vanish_on_constant_planes():

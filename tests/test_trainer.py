@@ -128,7 +128,7 @@ def test_a_batch_of_views_averages_their_losses_and_counts_each_view_for_densifi
     single = Trainer(tiny_problem()[0], [view, second], settings, 4.0)     # the same state, to take views one by one
     losses, grad_norms, seen = [], [], []
     for index in (0, 1):
-        loss, _, out = single._view_loss(index, distortion_stage=False)
+        loss, _, out = single._view_loss(index)
         loss.backward()
         losses.append(loss.item())
         grad_norms.append((out.info.means2d.grad * torch.tensor([16.0, 16.0])).norm(dim=-1) * (out.info.radii > 0))
@@ -252,6 +252,8 @@ def test_the_scene_deformation_moves_points_by_the_axis_fields_seen_from_the_inp
     assert deformation(means, torch.zeros(2))["position"].abs().max() == 0
     twice = deformation(means, 2 * t)["position"]
     assert torch.allclose(twice, 2 * deformation(means, t)["position"], atol=1e-6)
+    both = deformation(means, torch.stack([t, 2 * t]))["position"]                # several stamps in one call
+    assert both.shape == (2, 3, 3) and torch.equal(both[1], twice)
 
 
 def test_on_the_gaussian_scene_the_exact_deformation_recovers_most_of_what_the_distortion_costs(capsys):
@@ -267,6 +269,33 @@ def test_on_the_gaussian_scene_the_exact_deformation_recovers_most_of_what_the_d
         psnr[variant] = row["psnr"]
     # measured: 48.5, 36.6 and 42.5 dB
     assert psnr["clean"] > psnr["vanilla"] + 6 and psnr["true-offsets"] > psnr["vanilla"] + 3
+
+
+def test_the_distortion_stage_loss_is_each_view_offset_at_its_stamp_plus_regularisers_and_l_distort():
+    gaussians, view = tiny_problem()
+    shifted = torch.eye(4)
+    shifted[0, 3] = 0.05
+    second = TrainView(view.image.flip(1), shifted, view.K, stamp=torch.tensor([0.6, -0.3]), depth=view.depth)
+    settings = SETTINGS.model_copy(update={"batch_views": 2, "input_view_weight": 1.0, "w_distort": 0.5,
+                                           "w_tv": 0.1})
+    trainer = Trainer(gaussians, [view, second], settings, 4.0)
+    trainer.step = settings.vanilla_iterations
+    with torch.no_grad():                         # a field that training has moved off the canonical scene
+        for grids in trainer.field.grids:
+            for g in grids:
+                g.mul_(1 + 0.3 * torch.randn(g.shape, generator=torch.Generator().manual_seed(3)))
+        for head in trainer.field.heads.values():
+            head[-1].weight.normal_(0, 0.05, generator=torch.Generator().manual_seed(4))
+    trainer._next_views = lambda: [1, 0]
+    means = trainer.g.means
+    views = [trainer._view_loss(i, trainer.field(means, trainer.stamps[i]))[0].item() for i in (1, 0)]
+    reg = trainer.field.regularisers()
+    pull = sum(o.abs().mean() for o in trainer.field(means, torch.zeros(2)).values()).item()
+    assert pull > 1e-3
+    expected = sum(views) / 2 + 0.1 * (reg["plane_tv"] + reg["stamp_smoothness"]).item() + 0.5 * pull
+    terms = trainer._iteration()
+    assert terms["loss"] == pytest.approx(expected, rel=1e-5)
+    assert terms["l_distort"] == pytest.approx(pull, rel=1e-5)
 
 
 def test_a_given_field_replaces_the_learned_one_and_a_parameterless_one_trains():

@@ -143,7 +143,17 @@ def read_at_pixels(field: torch.Tensor, uv: np.ndarray) -> torch.Tensor:
 
 class ExactOffsets(torch.nn.Module):
     """A distortion's exact offsets in the distortion field's call, in place of a learned field: nothing to learn,
-    nothing to regularise."""
+    nothing to regularise. Subclasses give the offsets at one stamp (`at`); the call takes one stamp [2] or several
+    [S, 2], as the field's does."""
+
+    def at(self, means: torch.Tensor, stamp: torch.Tensor) -> dict[str, torch.Tensor]:
+        raise NotImplementedError
+
+    def forward(self, means: torch.Tensor, stamps: torch.Tensor) -> dict[str, torch.Tensor]:
+        if stamps.dim() == 1:
+            return self.at(means, stamps)
+        each = [self.at(means, stamp) for stamp in stamps]
+        return {name: torch.stack([o[name] for o in each]) for name in each[0]}
 
     def regularisers(self) -> dict[str, torch.Tensor]:
         return {"plane_tv": torch.zeros(()), "stamp_smoothness": torch.zeros(())}
@@ -169,7 +179,7 @@ class TrueOffsets(ExactOffsets):
                                      "offsets are looked up by stamp, so each stamp needs one frame")
             self.frames[key] = (view, d)
 
-    def forward(self, means: torch.Tensor, stamp: torch.Tensor) -> dict[str, torch.Tensor]:
+    def at(self, means: torch.Tensor, stamp: torch.Tensor) -> dict[str, torch.Tensor]:
         view, d = self.frames[tuple(stamp.tolist())]
         c2w, K = view.c2w.double().numpy(), view.K.double().numpy()
         uv, z = project_points(means.detach().cpu().double().numpy(), c2w, K)
@@ -251,7 +261,7 @@ class SceneDeformation(ExactOffsets):
         self.c2w = np.asarray(input_c2w, np.float64)
         self.K = np.asarray(K, np.float64)
 
-    def forward(self, means: torch.Tensor, stamp: torch.Tensor) -> dict[str, torch.Tensor]:
+    def at(self, means: torch.Tensor, stamp: torch.Tensor) -> dict[str, torch.Tensor]:
         uv, z = project_points(means.detach().cpu().double().numpy(), self.c2w, self.K)
         ab = read_at_pixels(self.fields, uv).double()
         t = stamp.detach().cpu().double()

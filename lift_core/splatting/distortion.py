@@ -83,15 +83,17 @@ class DistortionField(torch.nn.Module):
         features = torch.cat(out, -1)
         return features[0] if single else features
 
-    def forward(self, means: torch.Tensor, stamp: torch.Tensor) -> dict[str, torch.Tensor]:
-        """Offsets {"position": [N, 3], "rotation": [N, 4], "log_scale": [N, 3]} of Gaussians at frame `stamp`; with
-        `input_anchored`, minus those at the input stamp (0, 0)."""
+    def forward(self, means: torch.Tensor, stamps: torch.Tensor) -> dict[str, torch.Tensor]:
+        """Offsets {"position", "rotation", "log_scale"} of Gaussians means [N, 3] at one frame stamp [2] ([N, 3],
+        [N, 4], [N, 3]) or at several [S, 2] ([S, N, ...]); with `input_anchored`, minus those at the input stamp
+        (0, 0)."""
         if not self.settings.input_anchored:
-            h = self.trunk(self.features(means, stamp))
+            h = self.trunk(self.features(means, stamps))
             return {name: head(h) for name, head in self.heads.items()}
-        h = self.trunk(self.features(means, torch.stack([stamp.to(means.dtype), means.new_zeros(2)])))
+        several = stamps.to(means.dtype).reshape(-1, 2)
+        h = self.trunk(self.features(means, torch.cat([several, means.new_zeros(1, 2)])))
         offsets = {name: head(h) for name, head in self.heads.items()}
-        return {name: o[0] - o[1] for name, o in offsets.items()}
+        return {name: (o[:-1] - o[-1:]).reshape(*stamps.shape[:-1], *o.shape[1:]) for name, o in offsets.items()}
 
     def regularisers(self) -> dict[str, torch.Tensor]:
         """Named plane regularisers: total variation of the spatial planes, smoothness (second difference) along the
@@ -112,7 +114,7 @@ class DistortionField(torch.nn.Module):
         return {"plane_tv": torch.as_tensor(tv), "stamp_smoothness": torch.as_tensor(smooth)}
 
 
-def l_distort(field: DistortionField, means: torch.Tensor) -> torch.Tensor:
-    """The paper's L_distort: the offsets at the input view's stamp (0, 0) pulled to zero (mean absolute value)."""
-    offsets = field(means, means.new_zeros(2))
+def l_distort(offsets: dict[str, torch.Tensor]) -> torch.Tensor:
+    """The paper's L_distort of the field's offsets at the input view's stamp (0, 0): pulled to zero (mean absolute
+    value)."""
     return sum(o.abs().mean() for o in offsets.values())

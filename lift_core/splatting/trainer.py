@@ -241,12 +241,11 @@ class Trainer:
             batch.append(self.queue.pop())
         return batch
 
-    def _view_loss(self, index: int, distortion_stage: bool) -> tuple[torch.Tensor, dict, RenderOutput]:
-        """The image and depth loss of view `index` (with the field's offsets in the distortion stage), its terms and
-        the rasterizer output."""
+    def _view_loss(self, index: int, offsets: dict | None = None) -> tuple[torch.Tensor, dict, RenderOutput]:
+        """The image and depth loss of view `index` rendered with `offsets` (the field's at its stamp, in the
+        distortion stage), its terms and the rasterizer output."""
         s = self.s
         view = self.views[index]
-        offsets = self.field(self.g.means, self.stamps[index]) if distortion_stage else None
         out = render_view(self.g, view, self.background, offsets, self.backend)
         out.info.means2d.retain_grad()
         l1 = (out.rgb - view.image).abs().mean()
@@ -268,9 +267,14 @@ class Trainer:
         s = self.s
         distortion_stage = self.field is not None and self.step >= s.vanilla_iterations
         indices = self._next_views()
+        pull = distortion_stage and s.use_l_distort and s.w_distort > 0
+        if distortion_stage:     # one field call for the batch's stamps and, for L_distort, the input stamp (0, 0)
+            stamps = [self.stamps[i] for i in indices] + ([self.stamps[indices[0]].new_zeros(2)] if pull else [])
+            field_out = self.field(self.g.means, torch.stack(stamps))
         losses, outs, logged = [], [], {}
-        for index in indices:
-            loss, view_terms, out = self._view_loss(index, distortion_stage)
+        for k, index in enumerate(indices):
+            offsets = {name: o[k] for name, o in field_out.items()} if distortion_stage else None
+            loss, view_terms, out = self._view_loss(index, offsets)
             losses.append(loss)
             outs.append(out)
             for key, value in view_terms.items():
@@ -280,10 +284,10 @@ class Trainer:
         if distortion_stage:
             reg = self.field.regularisers()
             loss = loss + s.w_tv * (reg["plane_tv"] + reg["stamp_smoothness"])
-            if s.use_l_distort and s.w_distort > 0:
-                ld = l_distort(self.field, self.g.means)
-                loss = loss + s.w_distort * ld
-                terms["l_distort"] = ld.item()
+        if pull:
+            ld = l_distort({name: o[-1] for name, o in field_out.items()})
+            loss = loss + s.w_distort * ld
+            terms["l_distort"] = ld.item()
         self.optimizer.zero_grad(set_to_none=True)
         if self.field_optimizer is not None:
             self.field_optimizer.zero_grad(set_to_none=True)
