@@ -256,19 +256,45 @@ def test_the_scene_deformation_moves_points_by_the_axis_fields_seen_from_the_inp
     assert both.shape == (2, 3, 3) and torch.equal(both[1], twice)
 
 
+def test_input_seen_masks_keep_the_pixels_whose_surface_the_input_view_sees_unoccluded():
+    from lift_core.evaluation.splat_benchmark import input_seen_masks, masked_psnr
+
+    K = torch.tensor([[20.0, 0, 8.0], [0, 20.0, 8.0], [0, 0, 1]])
+    plane = torch.full((16, 16), 4.0)
+    occluded = plane.clone()
+    occluded[:, 12:14] = 2.0                      # something nearer hides input columns 12 and 13
+    aside = torch.eye(4)
+    aside[0, 3] = 1.0                             # one unit right: a test pixel u shows the input's u + 5
+    test_depth = plane.clone()
+    test_depth[0] = 0.0                           # unknown depth: not seen
+    view = TrainView(torch.zeros(16, 16, 3), aside, K, depth=test_depth)
+    input_view = TrainView(torch.zeros(16, 16, 3), torch.eye(4), K, depth=occluded, is_input=True)
+    [mask] = input_seen_masks([view], input_view)
+    expected = torch.zeros(16, 16, dtype=torch.bool)
+    expected[1:, :11] = True                      # u + 5 inside the input frame
+    expected[1:, 7:9] = False                     # u + 5 in the hidden columns
+    assert torch.equal(mask, expected)
+    pred, target = torch.zeros(16, 16, 3), torch.zeros(16, 16, 3)
+    pred[..., 0][mask] = 0.3                      # error only where seen: its PSNR is that of 0.3 in one channel of 3
+    assert masked_psnr([pred], [target], [mask]) == pytest.approx(10 * np.log10(3 / 0.09))
+    assert masked_psnr([pred], [target], [~mask]) == float("inf")
+    assert masked_psnr([pred], [target], [torch.zeros(16, 16, dtype=torch.bool)]) is None
+
+
 def test_on_the_gaussian_scene_the_exact_deformation_recovers_most_of_what_the_distortion_costs(capsys):
     from flows.cli import main
 
     args = ["bench", "splat", "--synthetic", "0", "--plan", "tiny", "--size", "48", "--iterations", "60",
             "--distortion", "6", "--gaussian-scene", "--json"]
-    psnr = {}
+    psnr, seen = {}, {}
     for variant in ("clean", "vanilla", "true-offsets"):
         assert main([*args, "--variant", variant]) == 0
         row = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
         assert row["scene"] == "gaussians" and row["variant"] == variant
-        psnr[variant] = row["psnr"]
-    # measured: 48.5, 36.6 and 42.5 dB
+        psnr[variant], seen[variant] = row["psnr"], row["psnr_input_seen"]
+    # measured: 48.5, 36.6 and 42.5 dB; where the input view sees, 49.5, 36.7 and 42.5
     assert psnr["clean"] > psnr["vanilla"] + 6 and psnr["true-offsets"] > psnr["vanilla"] + 3
+    assert seen["clean"] > seen["vanilla"] + 6 and seen["true-offsets"] > seen["vanilla"] + 3
 
 
 def test_the_distortion_stage_loss_is_each_view_offset_at_its_stamp_plus_regularisers_and_l_distort():

@@ -25,7 +25,7 @@ import torch
 import torch.nn.functional as F
 
 from lift_core.alignment import merge_point_cloud
-from lift_core.cameras import project_points, scale_intrinsics
+from lift_core.cameras import in_image, pixel_rays, project_points, scale_intrinsics
 from lift_core.config import DistortionSettings, RenderSettings, SceneSettings, TrainingSettings, TrajectorySettings
 from lift_core.evaluation.metrics import image_scores, lpips_models
 from lift_core.evaluation.registration import GroundTruthScene
@@ -55,14 +55,55 @@ def to_view(scene: GroundTruthScene, v: int) -> TrainView:
                      torch.from_numpy(scene.K).float())
 
 
-def score_views(gaussians, views: list[TrainView], background: torch.Tensor) -> dict:
+def score_views(gaussians, views: list[TrainView], background: torch.Tensor,
+                seen: list[torch.Tensor] | None = None) -> dict:
     """PSNR, SSIM and LPIPS (AlexNet; None when its weights are not installed) of the Gaussians on `views`, means over
-    the views (no distortion offsets)."""
+    the views (no distortion offsets). With `seen` (one [H, W] mask a view, `input_seen_masks`), also
+    "psnr_input_seen": the PSNR of the squared error pooled over the masked pixels of all the views."""
     lpips = lpips_models(("alex",))
     with torch.no_grad():
-        scores = [image_scores(render_view(gaussians, v, background).rgb.clamp(0, 1), v.image, lpips) for v in views]
-    return {key: None if scores[0][key] is None else float(np.mean([s[key] for s in scores]))
-            for key in ("psnr", "ssim", "lpips")}
+        renders = [render_view(gaussians, v, background).rgb.clamp(0, 1) for v in views]
+    scores = [image_scores(r, v.image, lpips) for r, v in zip(renders, views)]
+    row = {key: None if scores[0][key] is None else float(np.mean([s[key] for s in scores]))
+           for key in ("psnr", "ssim", "lpips")}
+    if seen is not None:
+        row["psnr_input_seen"] = masked_psnr(renders, [v.image for v in views], seen)
+    return row
+
+
+def masked_psnr(preds: list[torch.Tensor], targets: list[torch.Tensor], masks: list[torch.Tensor]) -> float | None:
+    """PSNR (images in [0, 1]) of the squared error pooled over the pixels of masks [H, W] in all the images (inf
+    without error, as `metrics.psnr`); None when no pixel is masked."""
+    total = sum(float(((p - t) ** 2).mean(-1)[m].sum()) for p, t, m in zip(preds, targets, masks, strict=True))
+    count = sum(int(m.sum()) for m in masks)
+    if count == 0:
+        return None
+    return float("inf") if total == 0 else float(10 * np.log10(count / total))
+
+
+def input_seen_masks(views: list[TrainView], input_view: TrainView, tolerance: float = 0.03) -> list[torch.Tensor]:
+    """The pixels [H, W] of each view whose surface the input view sees: the view's depth unprojected lands inside
+    the input frame, in front of it, within `tolerance` (relative) of the input view's depth there (not hidden
+    behind something nearer). What one image can tell about a scene; the rest only generated frames show. Needs the
+    depth of every view and of the input view (0 = unknown: not seen)."""
+    reference = input_view.depth.double().numpy()
+    H0, W0 = reference.shape
+    c2w0, K0 = input_view.c2w.double().numpy(), input_view.K.double().numpy()
+    masks = []
+    for view in views:
+        depth = view.depth.double().numpy()
+        H, W = depth.shape
+        rays = pixel_rays(view.K.double().numpy(), W, H).reshape(-1, 3)
+        c2w = view.c2w.double().numpy()
+        world = (rays * depth.reshape(-1, 1)) @ c2w[:3, :3].T + c2w[:3, 3]
+        uv, z = project_points(world, c2w0, K0)
+        inside = (depth.reshape(-1) > 0) & in_image(uv, z, W0, H0)
+        px = uv[inside].astype(int)
+        there = reference[px[:, 1], px[:, 0]]
+        seen = inside.copy()
+        seen[inside] = (there > 0) & (np.abs(there - z[inside]) <= tolerance * z[inside])
+        masks.append(torch.from_numpy(seen.reshape(H, W)))
+    return masks
 
 
 def splat_benchmark(scene: GroundTruthScene, test: list[int], settings: TrainingSettings,
@@ -318,6 +359,7 @@ def synthetic_ablation(scene: AblationScene, settings: TrainingSettings, variant
     """Train each variant (names of ABLATION_VARIANTS or DIAGNOSTIC_VARIANTS) with the same budget; return one
     benchmark row each (`on_row` is called with each row as it is finished)."""
     rows = []
+    seen = input_seen_masks(scene.test, next(v for v in scene.clean if v.is_input))
     for name in variants:
         variant = variant_settings(settings, name)
         start = time.perf_counter()
@@ -326,7 +368,8 @@ def synthetic_ablation(scene: AblationScene, settings: TrainingSettings, variant
                           variant, scene.extent, field=field)
         result, _ = trainer.train()
         rows.append({"variant": name, "train_views": len(scene.clean), "test_views": len(scene.test),
-                     "iterations": trainer.step, **score_views(result, scene.test, torch.tensor(variant.background)),
+                     "iterations": trainer.step,
+                     **score_views(result, scene.test, torch.tensor(variant.background), seen),
                      "seconds": round(time.perf_counter() - start, 1), "gaussians": len(result),
                      "device": trainer.log["device"]})
         if on_row is not None:
