@@ -9,6 +9,21 @@ from lift_core.splatting.distortion import DistortionField, l_distort, plane_lay
 AABB = torch.tensor([[-1.0, -1.0, 2.0], [1.0, 1.0, 4.0]])
 
 
+def moved(field, heads=True, bias=False):
+    """What training does to a field: its planes scaled at random and (`heads`) its heads' last layers drawn, so its
+    offsets are no longer zero and depend on the stamp."""
+    with torch.no_grad():
+        for grids in field.grids:
+            for g in grids:
+                g.mul_(1 + 0.3 * torch.randn_like(g))
+        if heads:
+            for head in field.heads.values():
+                head[-1].weight.normal_(0, 0.5)
+                if bias:
+                    head[-1].bias.normal_(0, 0.5)
+    return field
+
+
 def test_layouts_have_nine_and_ten_planes_and_no_stamp_stamp_plane_in_the_paper():
     paper, published = plane_layout("paper"), plane_layout("published")
     assert len(paper) == 9 and len(published) == 10
@@ -36,12 +51,7 @@ def test_offsets_depend_on_the_stamp_once_planes_and_heads_move_and_l_distort_se
                             AABB)
     means = torch.rand(20, 3) * 2 - 1 + torch.tensor([0.0, 0.0, 3.0])
     assert l_distort(field(means, torch.zeros(2))) == 0
-    with torch.no_grad():                         # what training does to the planes and the heads' last layers
-        for grids in field.grids:
-            for g in grids:
-                g.mul_(1 + 0.3 * torch.randn_like(g))
-        for head in field.heads.values():
-            head[-1].weight.normal_(0, 0.5)
+    moved(field)
     a = field(means, torch.tensor([1.0, 0.0]))["position"]
     b = field(means, torch.tensor([-1.0, 0.5]))["position"]
     assert (a - b).abs().mean() > 1e-3
@@ -55,13 +65,7 @@ def test_an_input_anchored_field_is_exactly_zero_at_the_input_stamp_and_the_plai
     torch.manual_seed(0)
     settings = DistortionFieldSettings(spatial_resolution=8, stamp_resolution=5, features=4, hidden=8)
     plain = DistortionField(settings, AABB)
-    with torch.no_grad():
-        for grids in plain.grids:
-            for g in grids:
-                g.mul_(1 + 0.3 * torch.randn_like(g))
-        for head in plain.heads.values():
-            head[-1].weight.normal_(0, 0.5)
-            head[-1].bias.normal_(0, 0.5)
+    moved(plain, bias=True)
     anchored = DistortionField(settings.model_copy(update={"input_anchored": True}), AABB)
     anchored.load_state_dict(plain.state_dict())
     means = torch.rand(20, 3) * 2 - 1 + torch.tensor([0.0, 0.0, 3.0])
@@ -76,10 +80,7 @@ def test_features_at_several_stamps_are_those_at_each_stamp():
     torch.manual_seed(0)
     field = DistortionField(DistortionFieldSettings(spatial_resolution=8, stamp_resolution=5, features=4, hidden=8,
                                                     layout="published"), AABB)
-    with torch.no_grad():
-        for grids in field.grids:
-            for g in grids:
-                g.mul_(1 + 0.3 * torch.randn_like(g))
+    moved(field, heads=False)
     means = torch.rand(20, 3) * 2 - 1 + torch.tensor([0.0, 0.0, 3.0])
     stamps = torch.tensor([[0.7, -0.4], [0.0, 0.0], [-1.0, 0.5]])
     together = field.features(means, stamps)
@@ -94,12 +95,7 @@ def test_offsets_at_several_stamps_are_those_at_each_stamp(anchored):
     torch.manual_seed(0)
     field = DistortionField(DistortionFieldSettings(spatial_resolution=8, stamp_resolution=5, features=4, hidden=8,
                                                     input_anchored=anchored), AABB)
-    with torch.no_grad():
-        for grids in field.grids:
-            for g in grids:
-                g.mul_(1 + 0.3 * torch.randn_like(g))
-        for head in field.heads.values():
-            head[-1].weight.normal_(0, 0.5)
+    moved(field)
     means = torch.rand(20, 3) * 2 - 1 + torch.tensor([0.0, 0.0, 3.0])
     stamps = torch.tensor([[0.7, -0.4], [0.0, 0.0], [-1.0, 0.5]])
     together = field(means, stamps)
