@@ -199,7 +199,7 @@ def cmd_bench_raster(args) -> int:
 
 
 def cmd_bench_splat(args) -> int:
-    from lift_core.config import DistortionSettings, TrainingSettings
+    from lift_core.config import DistortionSettings, EvaluationSettings, TrainingSettings
     from lift_core.evaluation import splat_benchmark as SB
 
     if (args.colmap is None) == (args.synthetic is None):
@@ -217,6 +217,9 @@ def cmd_bench_splat(args) -> int:
             raise UsageError(f"--colmap {args.colmap}: no such folder; it must hold images/ and sparse/0/")
         if args.ablation:
             raise UsageError("--ablation needs --synthetic SEED: the variants are scored against clean ground truth")
+        if args.refine_poses:
+            raise UsageError("--refine-poses needs --synthetic SEED: --colmap scores its held-out views at their "
+                             "true cameras")
         scene = colmap_source(args.colmap, args.size or 384)
         names = [Path(n).stem for n in sorted(p.name for p in (Path(args.colmap) / "images").iterdir())]
         test = [names.index(t) for t in args.test.split(",") if t in names]
@@ -237,6 +240,7 @@ def cmd_bench_splat(args) -> int:
     trajectory = validate_settings(TrajectorySettings, args.plan, f"--plan {args.plan}")
     distortion = validate_settings(DistortionSettings, {"displacement_px": args.distortion, "coherence": args.coherence},
                                    "--distortion/--coherence")
+    refine = validate_settings(EvaluationSettings, {"refine_iterations": args.refine_poses}, "--refine-poses")
     scene = SB.ablation_scene(args.synthetic, trajectory, args.size or 96, distortion)
     try:
         settings = SB.ablation_settings(args.iterations or 1200, len(scene.clean), args.w_distort,
@@ -250,9 +254,10 @@ def cmd_bench_splat(args) -> int:
     def log_row(row):
         row["distortion_px"] = args.distortion
         row["scene"] = "gaussians" if args.gaussian_scene else "analytic"
+        row["refine_poses"] = args.refine_poses
         print(json.dumps(row), file=sys.stderr, flush=True)
 
-    rows = SB.synthetic_ablation(scene, settings, variants, on_row=log_row)
+    rows = SB.synthetic_ablation(scene, settings, variants, on_row=log_row, refine=refine)
     _emit({"rows": rows} if args.ablation else rows[0], args.json)
     return 0
 
@@ -594,6 +599,10 @@ def build_parser() -> argparse.ArgumentParser:
                    "linear in the stamp (--distortion px at stamp distance 1, seen from the input view): exactly "
                    "the distortion field's form; --coherence then only shapes the discarded image-space frames")
     p.add_argument("--ablation", action="store_true", help="--synthetic: run every variant, print {\"rows\": [...]}")
+    p.add_argument("--refine-poses", type=int, default=0, metavar="STEPS", help="--synthetic: score as the paper "
+                   "does, after refining each held-out pose against the frozen Gaussians (STEPS Adam steps a view, "
+                   "evaluation.refine_* rates); the scores at the true poses come as <key>_before (default 0: true "
+                   "poses only)")
     p.add_argument("--size", type=int, help="longest image side (colmap default 384, synthetic 96)")
     p.add_argument("--iterations", type=int, help="iterations (colmap: cap, default unbounded; synthetic: 1200, "
                    "half vanilla, half with the field)")

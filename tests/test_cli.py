@@ -94,3 +94,10 @@ def test_scene_lists_resolve_names_files_and_presets(tmp_path):
         scene_list(str(custom), "tnt")
     with pytest.raises(UsageError, match="no such scene-list file"):
         scene_list(str(tmp_path / "none.yaml"), "colmap")
+
+
+def test_bench_splat_refines_poses_only_on_the_synthetic_benchmark(capsys, tmp_path):
+    assert main(["bench", "splat", "--colmap", str(tmp_path), "--refine-poses", "50", "--json"]) == 2
+    assert "--refine-poses needs --synthetic SEED" in capsys.readouterr().err
+    assert main(["bench", "splat", "--synthetic", "0", "--refine-poses", "-1", "--json"]) == 2
+    assert "--refine-poses" in capsys.readouterr().err

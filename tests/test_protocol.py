@@ -94,7 +94,8 @@ def test_pose_refinement_moves_a_perturbed_pose_towards_the_truth(gaussians_and_
         rgb = P.render(g, torch.from_numpy(np.linalg.inv(true)).float(), K, W, H, bg).rgb.clamp(0, 1)
     view = P.EvalView("gt", (rgb.numpy() * 255).round().astype(np.uint8), true, K)
     start = true @ make_c2w(axis_angle_to_rotmat([1, 0.3, 0], 0.03), [0.13, 0.03, 0.02])
-    best, log = P.refine_pose(g, view, start, EvaluationSettings(refine_iterations=60), bg, 2.0)
+    best, log = P.refine_pose(g, torch.from_numpy(view.image).float() / 255.0, K, start,
+                              EvaluationSettings(refine_iterations=60), bg, 2.0)
     assert log["l1_best"] < 0.5 * log["l1_start"]
     # small rotations and translations trade off, so judge the pose by where it puts the scene: the reprojection
     # error of the Gaussians' centres against the true pose
@@ -109,3 +110,25 @@ def test_pose_refinement_moves_a_perturbed_pose_towards_the_truth(gaussians_and_
     after = P.score_view(g, view, best, bg, {})
     assert after["l1"] == pytest.approx(log["l1_best"], rel=1e-4) and after["psnr"] > before["psnr"] + 3
     assert "lpips" not in after                     # no LPIPS net asked for, none reported
+
+
+def test_benchmark_scores_after_refinement_and_keeps_the_true_pose_scores_as_before(gaussians_and_K):
+    from lift_core.evaluation.splat_benchmark import score_views
+    from lift_core.splatting.trainer import TrainView
+
+    g, K = gaussians_and_K
+    bg = torch.zeros(3)
+    off = make_c2w(axis_angle_to_rotmat([0, 1, 0], 0.02), [0.08, 0.02, 0.0])
+    with torch.no_grad():                          # the image is of a pose the view's recorded camera misses
+        rgb = P.render(g, torch.from_numpy(np.linalg.inv(off)).float(), K, W, H, bg).rgb.clamp(0, 1)
+    view = TrainView(rgb, torch.eye(4), torch.from_numpy(K).float(), depth=torch.ones(H, W))
+    everywhere = [torch.ones(H, W, dtype=torch.bool)]
+    plain = score_views(g, [view], bg, everywhere)
+    refined = score_views(g, [view], bg, everywhere, EvaluationSettings(refine_iterations=60))
+    assert set(plain) == {"psnr", "ssim", "lpips", "psnr_input_seen"}
+    for key in plain:
+        assert refined[key + "_before"] == plain[key]
+    assert refined["psnr"] > plain["psnr"] + 3 and refined["ssim"] > plain["ssim"]
+    # one view, every pixel masked: the pooled PSNR is the view's
+    assert refined["psnr_input_seen"] == pytest.approx(refined["psnr"], rel=1e-6)
+    assert score_views(g, [view], bg, everywhere, EvaluationSettings(refine_iterations=0)) == plain

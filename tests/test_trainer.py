@@ -290,7 +290,8 @@ def test_on_the_gaussian_scene_the_exact_deformation_recovers_most_of_what_the_d
     for variant in ("clean", "vanilla", "true-offsets"):
         assert main([*args, "--variant", variant]) == 0
         row = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
-        assert row["scene"] == "gaussians" and row["variant"] == variant
+        assert row["scene"] == "gaussians" and row["variant"] == variant and row["refine_poses"] == 0
+        assert "psnr_before" not in row                 # scored at the true poses only
         psnr[variant], seen[variant] = row["psnr"], row["psnr_input_seen"]
     # measured: 48.5, 36.6 and 42.5 dB; where the input view sees, 49.5, 36.7 and 42.5
     assert psnr["clean"] > psnr["vanilla"] + 6 and psnr["true-offsets"] > psnr["vanilla"] + 3

@@ -181,13 +181,22 @@ def _skew(w: torch.Tensor) -> torch.Tensor:
     return torch.stack([torch.stack([z, -w[2], w[1]]), torch.stack([w[2], z, -w[0]]), torch.stack([-w[1], w[0], z])])
 
 
-def refine_pose(g: Gaussians, view: EvalView, c2w_rec: np.ndarray, settings: EvaluationSettings,
+def median_depth(g: Gaussians, w2c: np.ndarray | None = None) -> float:
+    """The Gaussians' median depth before the camera w2c [4, 4] (default: the reconstruction frame's input camera),
+    `refine_pose`'s unit of translation."""
+    means = g.means.detach()
+    if w2c is not None:
+        means = means @ _tensor(w2c)[:3, :3].T + _tensor(w2c)[:3, 3]
+    return float(torch.median(means[:, 2]).clamp_min(1e-3))
+
+
+def refine_pose(g: Gaussians, target: torch.Tensor, K: np.ndarray, c2w_rec: np.ndarray, settings: EvaluationSettings,
                 background: torch.Tensor, depth_unit: float) -> tuple[np.ndarray, dict]:
-    """Refine a ground-truth pose c2w_rec [4, 4] (reconstruction frame) against the frozen Gaussians; return (the
-    best pose seen, {"l1_start", "l1_best", "best_step", "iterations"}). Translation steps are `depth_unit` (the
-    median scene depth) times the learning rate."""
-    H, W = view.image.shape[:2]
-    target = torch.from_numpy(view.image).float() / 255.0
+    """Refine a ground-truth pose c2w_rec [4, 4] (reconstruction frame) of the image `target` [H, W, 3] in [0, 1]
+    (intrinsics K) against the frozen Gaussians; return (the best pose seen, {"l1_start", "l1_best", "best_step",
+    "iterations"}). Translation steps are `depth_unit` (the median scene depth, `median_depth`) times the learning
+    rate."""
+    H, W = target.shape[:2]
     w2c0 = _tensor(c2w_to_w2c(c2w_rec))
     centre = _tensor(c2w_rec[:3, 3])
     rot = torch.zeros(3, requires_grad=True)
@@ -208,7 +217,7 @@ def refine_pose(g: Gaussians, view: EvalView, c2w_rec: np.ndarray, settings: Eva
     T = settings.refine_iterations
     for step in range(T + 1):
         w2c = pose()
-        loss = (render(g, w2c, view.K, W, H, background, centre).rgb.clamp(0, 1) - target).abs().mean()
+        loss = (render(g, w2c, K, W, H, background, centre).rgb.clamp(0, 1) - target).abs().mean()
         value = float(loss.detach())
         if start is None:
             start = value
@@ -243,11 +252,12 @@ def evaluate_views(g: Gaussians, K_rec: np.ndarray, views: list[EvalView], point
     scale, source = estimate_scale(g, K_rec, views, points, settings, background)
     lpips = lpips_models(settings.lpips_nets)
     per_view = []
-    depth_unit = float(torch.median(g.means[:, 2]).clamp_min(1e-3))
+    depth_unit = median_depth(g)
     for view in views[1:]:
         start = to_reconstruction(view.c2w, views[0].c2w, scale)
         before = score_view(g, view, start, background, lpips)
-        refined, log = refine_pose(g, view, start, settings, background, depth_unit) \
+        target = torch.from_numpy(view.image).float() / 255.0
+        refined, log = refine_pose(g, target, view.K, start, settings, background, depth_unit) \
             if settings.refine_iterations > 0 else (start, {"best_step": 0})
         after = score_view(g, view, refined, background, lpips)
         moved = np.linalg.norm(refined[:3, 3] - start[:3, 3]) * scale

@@ -26,8 +26,16 @@ import torch.nn.functional as F
 
 from lift_core.alignment import merge_point_cloud
 from lift_core.cameras import in_image, pixel_rays, project_points, scale_intrinsics
-from lift_core.config import DistortionSettings, RenderSettings, SceneSettings, TrainingSettings, TrajectorySettings
+from lift_core.config import (
+    DistortionSettings,
+    EvaluationSettings,
+    RenderSettings,
+    SceneSettings,
+    TrainingSettings,
+    TrajectorySettings,
+)
 from lift_core.evaluation.metrics import image_scores, lpips_models
+from lift_core.evaluation.protocol import median_depth, refine_pose
 from lift_core.evaluation.registration import GroundTruthScene
 from lift_core.matching.flow import FlowMatcher
 from lift_core.splatting.gaussians import from_points
@@ -56,18 +64,31 @@ def to_view(scene: GroundTruthScene, v: int) -> TrainView:
 
 
 def score_views(gaussians, views: list[TrainView], background: torch.Tensor,
-                seen: list[torch.Tensor] | None = None) -> dict:
+                seen: list[torch.Tensor] | None = None, refine: EvaluationSettings | None = None) -> dict:
     """PSNR, SSIM and LPIPS (AlexNet; None when its weights are not installed) of the Gaussians on `views`, means over
     the views (no distortion offsets). With `seen` (one [H, W] mask a view, `input_seen_masks`), also
-    "psnr_input_seen": the PSNR of the squared error pooled over the masked pixels of all the views."""
+    "psnr_input_seen": the PSNR of the squared error pooled over the masked pixels of all the views. With `refine`
+    (refine_iterations > 0), the paper's protocol: each view's pose is first refined against the frozen Gaussians
+    (`protocol.refine_pose`), the scores are those at the refined poses, and the same scores at the true poses come
+    as "<key>_before"."""
+    scored = {"": views}
+    if refine is not None and refine.refine_iterations > 0:
+        scored = {"_before": views, "": []}
+        for v in views:
+            c2w = v.c2w.double().numpy()
+            refined, _ = refine_pose(gaussians, v.image, v.K.double().numpy(), c2w, refine, background,
+                                     median_depth(gaussians, np.linalg.inv(c2w)))
+            scored[""].append(replace(v, c2w=torch.from_numpy(refined).float()))
     lpips = lpips_models(("alex",))
-    with torch.no_grad():
-        renders = [render_view(gaussians, v, background).rgb.clamp(0, 1) for v in views]
-    scores = [image_scores(r, v.image, lpips) for r, v in zip(renders, views)]
-    row = {key: None if scores[0][key] is None else float(np.mean([s[key] for s in scores]))
-           for key in ("psnr", "ssim", "lpips")}
-    if seen is not None:
-        row["psnr_input_seen"] = masked_psnr(renders, [v.image for v in views], seen)
+    row = {}
+    for suffix, posed in scored.items():
+        with torch.no_grad():
+            renders = [render_view(gaussians, v, background).rgb.clamp(0, 1) for v in posed]
+        scores = [image_scores(r, v.image, lpips) for r, v in zip(renders, posed)]
+        row.update({key + suffix: None if scores[0][key] is None else float(np.mean([s[key] for s in scores]))
+                    for key in ("psnr", "ssim", "lpips")})
+        if seen is not None:
+            row["psnr_input_seen" + suffix] = masked_psnr(renders, [v.image for v in posed], seen)
     return row
 
 
@@ -355,9 +376,10 @@ def variant_settings(settings: TrainingSettings, name: str) -> TrainingSettings:
 
 
 def synthetic_ablation(scene: AblationScene, settings: TrainingSettings, variants: list[str],
-                       on_row=None) -> list[dict]:
+                       on_row=None, refine: EvaluationSettings | None = None) -> list[dict]:
     """Train each variant (names of ABLATION_VARIANTS or DIAGNOSTIC_VARIANTS) with the same budget; return one
-    benchmark row each (`on_row` is called with each row as it is finished)."""
+    benchmark row each (`on_row` is called with each row as it is finished). `refine`: score after test-pose
+    refinement, as `score_views` does."""
     rows = []
     seen = input_seen_masks(scene.test, next(v for v in scene.clean if v.is_input))
     for name in variants:
@@ -369,7 +391,7 @@ def synthetic_ablation(scene: AblationScene, settings: TrainingSettings, variant
         result, _ = trainer.train()
         rows.append({"variant": name, "train_views": len(scene.clean), "test_views": len(scene.test),
                      "iterations": trainer.step,
-                     **score_views(result, scene.test, torch.tensor(variant.background), seen),
+                     **score_views(result, scene.test, torch.tensor(variant.background), seen, refine),
                      "seconds": round(time.perf_counter() - start, 1), "gaussians": len(result),
                      "device": trainer.log["device"]})
         if on_row is not None:
