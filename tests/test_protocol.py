@@ -8,7 +8,7 @@ from lift_core.cameras import axis_angle_to_rotmat, make_c2w, pixel_rays, projec
 from lift_core.config import EvaluationSettings, RenderSettings, SceneSettings, TrajectorySettings
 from lift_core.evaluation import protocol as P
 from lift_core.evaluation.datasets import DatasetError, read_scene
-from lift_core.splatting.gaussians import from_points
+from lift_core.splatting.gaussians import Gaussians, from_points
 from lift_core.synthetic import default_intrinsics, make_scene, render, write_scene_folder
 
 W, H = 64, 48
@@ -132,3 +132,17 @@ def test_benchmark_scores_after_refinement_and_keeps_the_true_pose_scores_as_bef
     # one view, every pixel masked: the pooled PSNR is the view's
     assert refined["psnr_input_seen"] == pytest.approx(refined["psnr"], rel=1e-6)
     assert score_views(g, [view], bg, everywhere, EvaluationSettings(refine_iterations=0)) == plain
+
+
+def test_the_refinement_unit_is_the_median_depth_of_what_lies_in_front_of_the_camera(gaussians_and_K):
+    g, _ = gaussians_and_K
+    z = g.means[:, 2]
+    assert P.median_depth(g) == pytest.approx(float(torch.median(z)))
+    behind = Gaussians(torch.cat([g.means, -g.means]), *(torch.cat([a, a]) for a in
+                         (g.quats, g.log_scales, g.opacity_logits, g.sh)), g.sh_degree)
+    assert P.median_depth(behind) == pytest.approx(float(torch.median(z)))    # a mirror image behind: ignored
+    turned = np.diag([-1.0, 1.0, -1.0, 1.0])                                  # looking the other way: all behind
+    assert P.median_depth(g, turned) == 1e-3
+    moved = np.eye(4)
+    moved[2, 3] = 1.0                                                          # w2c: one unit further away
+    assert P.median_depth(g, moved) == pytest.approx(float(torch.median(z)) + 1, rel=1e-6)

@@ -182,12 +182,14 @@ def _skew(w: torch.Tensor) -> torch.Tensor:
 
 
 def median_depth(g: Gaussians, w2c: np.ndarray | None = None) -> float:
-    """The Gaussians' median depth before the camera w2c [4, 4] (default: the reconstruction frame's input camera),
-    `refine_pose`'s unit of translation."""
+    """The median depth of the Gaussians in front of the camera w2c [4, 4] (default: the reconstruction frame's input
+    camera; 1e-3 when none is), `refine_pose`'s unit of translation. Those behind it do not count: in a scene around
+    the camera they would pull the median towards zero and freeze the translation."""
     means = g.means.detach()
     if w2c is not None:
         means = means @ _tensor(w2c)[:3, :3].T + _tensor(w2c)[:3, 3]
-    return float(torch.median(means[:, 2]).clamp_min(1e-3))
+    z = means[:, 2][means[:, 2] > 0]
+    return float(torch.median(z).clamp_min(1e-3)) if len(z) else 1e-3
 
 
 def refine_pose(g: Gaussians, target: torch.Tensor, K: np.ndarray, c2w_rec: np.ndarray, settings: EvaluationSettings,
