@@ -356,7 +356,8 @@ class EvaluationSettings(Settings):
         "its sparse points, or two-view triangulation with the nearest view (auto: the first one available)")
     refine_iterations: int = Field(default=500, ge=0, description="test-pose refinement: Adam steps per view (0: off)")
     refine_lr_rotation: float = Field(default=2e-3, gt=0, description="radians, cosine-decayed to 0")
-    refine_lr_translation: float = Field(default=2e-3, gt=0, description="times the median scene depth, cosine-decayed")
+    refine_lr_translation: float = Field(default=2e-3, gt=0, description="times the median depth of the Gaussians in "
+                                         "front of the view, cosine-decayed")
     lpips_nets: tuple[Literal["alex", "vgg"], ...] = Field(default=("alex", "vgg"), description="LPIPS backbones "
                                                            "scored when their weights are installed")
 
