@@ -357,7 +357,8 @@ class EvaluationSettings(Settings):
     refine_iterations: int = Field(default=500, ge=0, description="test-pose refinement: Adam steps per view (0: off)")
     refine_lr_rotation: float = Field(default=2e-3, gt=0, description="radians, cosine-decayed to 0")
     refine_lr_translation: float = Field(default=2e-3, gt=0, description="times the median depth of the Gaussians in "
-                                         "front of the view, cosine-decayed")
+                                         "front of the input camera (`bench splat --refine-poses`: of each "
+                                         "held-out camera), cosine-decayed")
     lpips_nets: tuple[Literal["alex", "vgg"], ...] = Field(default=("alex", "vgg"), description="LPIPS backbones "
                                                            "scored when their weights are installed")
 

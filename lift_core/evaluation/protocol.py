@@ -196,8 +196,8 @@ def refine_pose(g: Gaussians, target: torch.Tensor, K: np.ndarray, c2w_rec: np.n
                 background: torch.Tensor, depth_unit: float) -> tuple[np.ndarray, dict]:
     """Refine a ground-truth pose c2w_rec [4, 4] (reconstruction frame) of the image `target` [H, W, 3] in [0, 1]
     (intrinsics K) against the frozen Gaussians; return (the best pose seen, {"l1_start", "l1_best", "best_step",
-    "iterations"}). Translation steps are `depth_unit` (the median scene depth, `median_depth`) times the learning
-    rate."""
+    "iterations"}). Translation steps are `depth_unit` (a median depth of the Gaussians, `median_depth`) times the
+    learning rate."""
     H, W = target.shape[:2]
     w2c0 = _tensor(c2w_to_w2c(c2w_rec))
     centre = _tensor(c2w_rec[:3, 3])
