@@ -33,7 +33,20 @@ def cmd_plan(args) -> int:
     from lift_core.trajectory import plan_trajectory
 
     plan = plan_trajectory(_trajectory(args))
-    _emit(plan.summary(), args.json)
+    summary = plan.summary()
+    if args.motionctrl_rt:
+        from lift_core.config import MotionCtrlSettings
+        from lift_core.generation.motionctrl import motionctrl_rt
+
+        if args.speed is not None:
+            speed = validate_settings(MotionCtrlSettings, {"speed": args.speed}, "--speed").speed
+        else:
+            speed = (load_config(args.config).generation.motionctrl if args.config else MotionCtrlSettings()).speed
+        summary["speed"] = speed
+        summary["rt"] = {clip.id: motionctrl_rt(plan.clip_c2w(clip), speed).tolist() for clip in plan.clips}
+    elif args.speed is not None:
+        raise UsageError("--speed only applies with --motionctrl-rt")
+    _emit(summary, args.json)
     return 0
 
 
@@ -480,6 +493,10 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("plan", help="print the articulated trajectory plan's summary")
     p.add_argument("--preset", default="official", help="trajectory preset (official, small, tiny)")
     p.add_argument("--config", help="take the trajectory from this config (YAML path or preset name)")
+    p.add_argument("--motionctrl-rt", action="store_true", help="add \"rt\": each clip's camera rows [T x 12] as "
+                   "the motionctrl generator feeds them to the UNet")
+    p.add_argument("--speed", type=float, help="with --motionctrl-rt: MotionCtrl's speed (default: --config's "
+                   "generation.motionctrl.speed, else 1.0)")
     p.add_argument("--json", action="store_true", help="print one JSON object")
     p.set_defaults(func=cmd_plan)
 

@@ -163,22 +163,33 @@ class DistortionSettings(Settings):
 
 
 class MotionCtrlSettings(Settings):
-    """MotionCtrl-SVD (the paper's generator). Defaults follow MotionCtrl's SVD demo; the `paper` preset sets them."""
+    """MotionCtrl-SVD (the paper's generator). Defaults follow MotionCtrl's SVD demo (main/inference/motionctrl_cmcm.py,
+    TencentARC/MotionCtrl, branch svd); the `paper` preset takes the published LiftImage3D run's values
+    (docs/paper-settings.md)."""
 
     base_dir: str | None = Field(default=None, description="local diffusers folder of stable-video-diffusion-img2vid")
     checkpoint: str | None = Field(default=None, description="motionctrl_svd.ckpt (sgm layout)")
     unet_dir: str | None = Field(default=None, description="or: a diffusers-format MotionCtrl UNet folder")
     allow_pickle: bool = Field(default=False, description="allow a pickled checkpoint (trusted files only)")
-    width: int = Field(default=1024, ge=64, le=4096, multiple_of=64)
-    height: int = Field(default=576, ge=64, le=4096, multiple_of=64)
+    width: int | None = Field(default=None, ge=64, le=4096, multiple_of=64, description="width MotionCtrl generates "
+                              "at; null: the anchor's width rounded down to a multiple of 64, as MotionCtrl does. A "
+                              "size of another aspect ratio than the anchor's is refused (MotionCtrl would see a "
+                              "centre crop the other stages do not)")
+    height: int | None = Field(default=None, ge=64, le=4096, multiple_of=64, description="height, as width")
     steps: int = Field(default=25, ge=1, le=500, description="denoising steps")
     min_guidance: float = Field(default=1.0, ge=0, description="classifier-free guidance on the first frame")
     max_guidance: float = Field(default=2.5, ge=0, description="guidance on the last frame (linear in between)")
-    fps: int = Field(default=10, ge=1, le=60)
+    fps: int = Field(default=6, ge=1, le=60, description="the fps_id the UNet is conditioned on, as MotionCtrl's "
+                     "`fps_id` (diffusers' pipeline subtracts one from its `fps`, so it is passed fps + 1)")
     motion_bucket_id: int = Field(default=127, ge=0, le=1023)
     cond_aug: float = Field(default=0.02, ge=0, le=1, description="noise added to the conditioning image")
-    speed: float = Field(default=1.0, gt=0, description="multiplies the RT translations (with [3, 1, 4])")
-    decode_chunk: int = Field(default=8, ge=1, description="frames decoded at once by the VAE")
+    speed: float = Field(default=1.0, gt=0, description="multiplies the camera files' translations (with [3, 1, 4]) "
+                         "before they are made relative, as MotionCtrl's get_RT does")
+    decode_chunk: int = Field(default=1, ge=1, description="frames the VAE decodes at once (MotionCtrl's "
+                              "`decoding_t`; its temporal decoder sees only the frames of one chunk)")
+    dtype: Literal["auto", "float16", "float32"] = Field(default="auto", description="weights' precision; auto: "
+                                                         "float16 on CUDA (the `fp16` variant files when the base "
+                                                         "folder has them), float32 elsewhere")
     device: str = Field(default="cuda")
 
 
@@ -244,8 +255,15 @@ class DepthSettings(Settings):
         default="prior", description="prior: weight-free weak geometric guess; onnx: an exported Depth Anything V2 "
         ".onnx; transformers: a local Depth Anything V2 model folder; oracle: ground truth (tests)"
     )
-    checkpoint: str | None = Field(default=None, description="onnx file or transformers folder")
-    input_size: int = Field(default=518, ge=14, le=4096, description="short side fed to the model (multiple of 14)")
+    checkpoint: str | None = Field(default=None, description="onnx: an .onnx graph exported with dynamic height and "
+                                   "width; transformers: a model folder or upstream's depth_anything_v2_vit*.pth")
+    input_size: int = Field(default=518, ge=14, le=4096, description="short side fed to the model, at least this and "
+                            "rounded to a multiple of 14 (Depth Anything V2: 518)")
+    metric_max_depth: float | None = Field(default=None, gt=0, description="the checkpoint is one of Depth Anything "
+                                           "V2's metric models, predicting depth in metres up to this value (20: "
+                                           "Hypersim, indoor; 80: Virtual KITTI, outdoor), calibrated as depth; null: "
+                                           "a relative model predicting disparity (the paper's). A transformers "
+                                           "folder's config says which it is")
     device: str = Field(default="cpu")
     calibration: Literal["paper", "published"] = Field(
         default="paper", description="paper: median scale/shift in disparity space; published: disparity fitted "

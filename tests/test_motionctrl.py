@@ -14,11 +14,15 @@ from lift_core.generation.motionctrl import (  # noqa: E402
     MotionCtrlError,
     MotionCtrlGenerator,
     add_camera_control,
+    conditioning_image,
     diffusers_to_sgm,
+    generation_size,
     load_pipeline,
     load_state_dict,
     motionctrl_rt,
+    save_unet,
     sgm_to_diffusers,
+    weights_dtype,
 )
 from lift_core.trajectory import plan_trajectory  # noqa: E402
 
@@ -50,9 +54,10 @@ def tiny_pipeline(seed=0):
                                         feature_extractor=CLIPImageProcessor(crop_size=224, size=224))
 
 
-SETTINGS = MotionCtrlSettings(width=64, height=64, steps=2, device="cpu", decode_chunk=4)
+SETTINGS = MotionCtrlSettings(steps=2, device="cpu", decode_chunk=4)
 PLAN = plan_trajectory(TrajectorySettings.model_validate({"preset": "official", "frames_per_clip": 4}))
-ANCHOR = (np.random.default_rng(0).random((48, 80, 3)) * 255).astype(np.uint8)
+# 130 x 70 generates at 128 x 64: MotionCtrl's rounding down to multiples of 64.
+ANCHOR = (np.random.default_rng(0).random((70, 130, 3)) * 255).astype(np.uint8)
 
 
 def request(clip="left/up"):
@@ -90,7 +95,7 @@ def test_identity_projection_equals_plain_svd_and_perturbed_differs():
     add_camera_control(pipe.unet)
     gen = MotionCtrlGenerator(pipe, SETTINGS)
     frames = gen.generate(request())
-    assert frames.shape == (4, 48, 80, 3) and frames.dtype == np.uint8
+    assert frames.shape == (4, 70, 130, 3) and frames.dtype == np.uint8
     assert np.array_equal(frames[0], ANCHOR)
     assert np.array_equal(frames, plain)
     torch.manual_seed(1)
@@ -122,12 +127,85 @@ def test_rt_reaches_every_block_repeated_for_guidance():
         assert torch.allclose(features, rt.expand_as(features), atol=1e-6)
 
 
-def test_rt_rows_scale_translation_like_motionctrl():
-    c2w = PLAN.clip_c2w(PLAN.clip("up"))
-    rt = motionctrl_rt(c2w, speed=2.0)
-    assert np.allclose(rt[0], [1, 0, 0, 0, 0, 1, 0, 0, 0, 0, 1, 0])
-    # Camera k moved up (-y) by 0.0875 k; the w2c translation is +0.0875 k in y, scaled by 1 * speed.
-    assert rt[3, 7] == pytest.approx(3 * 0.0875 * 2.0, rel=1e-6)
+# The last frame's relative translation that MotionCtrl's get_RT (main/inference/motionctrl_cmcm.py, branch svd) feeds
+# the UNet for the published LiftImage3D camera files (motionctrlsvd/examples/camera_poses/test_camera_*.json): the
+# files' absolute w2c translations scaled by [3, 1, 4] * speed first, made relative to frame 0 after.
+UPSTREAM_LAST_TRANSLATION = {
+    ("right", 1.0): (-4.0803, 0.0, 2.8863), ("right", 1.6): (-6.5284, 0.0, 4.6182),    # Round-RI_90
+    ("left", 1.0): (4.0803, 0.0, 2.8863), ("left", 1.6): (6.5284, 0.0, 4.6182),        # Round-RI_f90
+    ("up", 1.0): (0.0, 1.3125, 0.0), ("up", 1.6): (0.0, 2.1, 0.0),                      # U
+    ("down", 1.0): (0.0, -1.3125, 0.0), ("down", 1.6): (0.0, -2.1, 0.0),                # D
+}
+# Frame 15 of test_camera_Round-RI_90.json (frame 0 is [I | (0, 0, 1.7)]): its rotation is the relative one.
+UPSTREAM_ROUND_RI_90_R15 = np.array([[0.0980171, 0, 0.9951847], [0, 1, 0], [-0.9951847, 0, 0.0980171]])
+
+
+@pytest.mark.parametrize("direction,speed", sorted(UPSTREAM_LAST_TRANSLATION))
+def test_rt_rows_equal_motionctrl_get_rt_on_the_published_camera_files(direction, speed):
+    official = plan_trajectory(TrajectorySettings.model_validate("official"))
+    for clip_id in (direction, "left/" + direction if direction != "right" else "up/right"):
+        rt = motionctrl_rt(official.clip_c2w(official.clip(clip_id)), speed).reshape(16, 3, 4)
+        assert np.allclose(rt[0], np.eye(3, 4), atol=1e-7)
+        assert np.allclose(rt[15, :, 3], UPSTREAM_LAST_TRANSLATION[direction, speed], atol=1e-4)
+    if direction == "right":
+        assert np.allclose(rt[15, :, :3], UPSTREAM_ROUND_RI_90_R15, atol=1e-6)
+
+
+def test_plan_command_prints_the_rows_the_generator_feeds(capsys):
+    import json
+
+    from flows.cli import main
+
+    assert main(["plan", "--preset", "official", "--motionctrl-rt", "--speed", "1.6", "--json"]) == 0
+    out = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+    assert out["clips"] == 16 and len(out["rt"]) == 16 and out["speed"] == 1.6
+    official = plan_trajectory(TrajectorySettings.model_validate("official"))
+    for clip in official.clips:
+        rows = np.array(out["rt"][clip.id])
+        assert rows.shape == (16, 12)
+        assert np.array_equal(rows, motionctrl_rt(official.clip_c2w(clip), 1.6).astype(np.float64))
+    assert np.allclose(np.array(out["rt"]["right"])[15, [3, 7, 11]], UPSTREAM_LAST_TRANSLATION["right", 1.6],
+                       atol=1e-4)
+    assert main(["plan", "--preset", "official", "--speed", "2", "--json"]) == 2
+
+
+def test_unet_is_conditioned_on_motionctrls_fps_id_not_diffusers_fps_minus_one():
+    pipe = tiny_pipeline()
+    add_camera_control(pipe.unet)
+    seen = []
+    pipe.unet.register_forward_pre_hook(lambda m, a, kw: seen.append(kw["added_time_ids"].clone()), with_kwargs=True)
+    settings = SETTINGS.model_copy(update={"fps": 10, "motion_bucket_id": 100, "cond_aug": 0.1, "steps": 1})
+    MotionCtrlGenerator(pipe, settings).generate(request())
+    assert seen and all(torch.allclose(ids, torch.tensor([10.0, 100.0, 0.1])) for ids in seen for ids in ids)
+
+
+def test_generation_size_follows_the_anchor_rounded_to_64_and_refuses_another_aspect():
+    assert generation_size((768, 1024), SETTINGS) == (1024, 768)
+    assert generation_size((683, 1024), SETTINGS) == (1024, 640)          # MotionCtrl's "not divisible by 64" resize
+    sized = SETTINGS.model_copy(update={"width": 512, "height": 384})
+    assert generation_size((768, 1024), sized) == (512, 384)
+    with pytest.raises(MotionCtrlError, match="another aspect ratio.*set both to null"):
+        generation_size((576, 1024), sized)
+    with pytest.raises(MotionCtrlError, match="both generation.motionctrl.width and height"):
+        generation_size((576, 1024), SETTINGS.model_copy(update={"width": 512}))
+    with pytest.raises(MotionCtrlError, match="at least 64 pixels"):
+        generation_size((48, 80), SETTINGS)
+
+
+def test_conditioning_image_is_motionctrls_cover_resize_centre_crop_and_round_down():
+    from PIL import Image
+
+    rng = np.random.default_rng(1)
+    wide = (rng.random((64, 96, 3)) * 255).astype(np.uint8)
+    # Covering 64 x 64 needs no resize: the centre crop keeps columns 16..79.
+    assert np.array_equal(np.asarray(conditioning_image(wide, 64, 64)), wide[:, 16:80])
+    # Same aspect: a bilinear resize; a size off the 64 grid is then resized (bicubic) to the multiple below.
+    big = (rng.random((100, 200, 3)) * 255).astype(np.uint8)
+    expected = Image.fromarray(big).resize((128, 64), Image.BILINEAR)
+    assert np.array_equal(np.asarray(conditioning_image(big, 128, 64)), np.asarray(expected))
+    odd = conditioning_image(ANCHOR, 130, 70)
+    assert odd.size == (128, 64)
+    assert np.array_equal(np.asarray(odd), np.asarray(Image.fromarray(ANCHOR).resize((128, 64), Image.BICUBIC)))
 
 
 def test_sgm_checkpoint_round_trip_and_known_names():
@@ -169,8 +247,40 @@ def test_load_pipeline_from_a_base_folder_and_an_sgm_checkpoint(tmp_path):
     loaded = load_pipeline(settings)
     for k, v in trained.unet.state_dict().items():
         assert torch.equal(loaded.unet.state_dict()[k], v)
-    assert MotionCtrlGenerator(loaded, settings).generate(request()).shape == (4, 48, 80, 3)
+    assert MotionCtrlGenerator(loaded, settings).generate(request()).shape == (4, 70, 130, 3)
     with pytest.raises(MotionCtrlError, match="does not exist"):
         load_pipeline(settings.model_copy(update={"checkpoint": str(tmp_path / "absent.ckpt")}))
     with pytest.raises(MotionCtrlError, match="not a diffusers pipeline folder"):
         load_pipeline(settings.model_copy(update={"base_dir": str(tmp_path)}))
+
+
+def test_weights_without_camera_control_are_refused(tmp_path):
+    pipe = tiny_pipeline()
+    pipe.save_pretrained(tmp_path / "svd")
+    plain_svd = diffusers_to_sgm(tiny_pipeline(seed=3).unet)             # a plain SVD UNet in the sgm layout
+    torch.save({"state_dict": plain_svd}, tmp_path / "svd.ckpt")
+    settings = SETTINGS.model_copy(update={"base_dir": str(tmp_path / "svd"), "checkpoint": str(tmp_path / "svd.ckpt")})
+    with pytest.raises(MotionCtrlError, match=r"no camera-control weights for 8 cc_projection keys.*plain SVD"):
+        load_pipeline(settings)
+    controlled = tiny_pipeline(seed=4)
+    add_camera_control(controlled.unet)
+    save_unet(controlled, tmp_path / "unet")
+    (tmp_path / "unet" / "cc_projection.safetensors").unlink()
+    with pytest.raises(MotionCtrlError, match="no camera-control weights for 8 cc_projection keys"):
+        load_pipeline(settings.model_copy(update={"unet_dir": str(tmp_path / "unet")}))
+
+
+def test_float16_weights_load_from_the_fp16_variant(tmp_path):
+    assert weights_dtype(SETTINGS) == torch.float32
+    assert weights_dtype(SETTINGS.model_copy(update={"device": "cuda"})) == torch.float16
+    pipe = tiny_pipeline()
+    pipe.save_pretrained(tmp_path / "svd", variant="fp16")
+    trained = tiny_pipeline(seed=3)
+    add_camera_control(trained.unet)
+    torch.save({"state_dict": diffusers_to_sgm(trained.unet)}, tmp_path / "motionctrl_svd.ckpt")
+    settings = SETTINGS.model_copy(update={"base_dir": str(tmp_path / "svd"), "dtype": "float16",
+                                           "checkpoint": str(tmp_path / "motionctrl_svd.ckpt")})
+    loaded = load_pipeline(settings)
+    assert loaded.unet.dtype == torch.float16 and loaded.vae.dtype == torch.float16
+    for k, v in trained.unet.state_dict().items():
+        assert torch.equal(loaded.unet.state_dict()[k], v.half())

@@ -2,14 +2,16 @@
 
 MotionCtrl's Camera Motion Control Module adds, to every temporal transformer block of the SVD UNet, a
 `cc_projection = Linear(C + 12, C)` applied after the temporal self-attention (attn1) and before norm2/attn2, to the
-concatenation of the hidden state and the camera pose RT of each frame: world-to-camera [R | t] relative to the first
-frame, flattened row-major to 12 values, with the translation scaled by [3, 1, 4] * speed as MotionCtrl does. The
-poses are repeated for classifier-free guidance.
+concatenation of the hidden state and the camera pose RT of each frame (`motionctrl_rt`). The poses are repeated for
+classifier-free guidance. What reaches the UNet follows MotionCtrl's own inference script (main/inference/
+motionctrl_cmcm.py, TencentARC/MotionCtrl, branch svd): the RT rows, the fps_id, the anchor's resize and centre crop,
+and a VAE decoding `decode_chunk` frames at a time.
 
 Loading: the base SVD components (VAE, image encoder, scheduler, feature extractor, UNet) from a local diffusers folder,
 plus either the official `motionctrl_svd.ckpt` (sgm key layout, the `state_dict` of a full DiffusionEngine; its UNet
 under `model.diffusion_model.` is converted to diffusers names on load) or a ready diffusers-format MotionCtrl UNet
-folder. Checkpoints load with `weights_only=True`; a pickled one is refused unless `allow_pickle` is set.
+folder. Checkpoints load with `weights_only=True`; a pickled one is refused unless `allow_pickle` is set. Weights
+without camera control (a plain SVD UNet) are refused, never run as plain SVD.
 
 Verified here with tiny random models only (see tests/test_motionctrl.py); the real-weights run is tests/gpu/.
 """
@@ -28,7 +30,12 @@ from lift_core.config import MotionCtrlSettings
 from lift_core.generation.base import ClipRequest
 
 RT_TRANSLATION_SCALE = np.array([3.0, 1.0, 4.0])
+# Frame 0 of MotionCtrl's camera files (examples/camera_poses/test_camera_Round-RI_90.json and the other orbits) is the
+# world-to-camera [I | (0, 0, 1.7)]. Its translations are scaled in that frame before the poses are made relative, so
+# an orbit's relative translation depends on where frame 0 sits; the planner's poses are re-anchored there first.
+RT_FRAME0_TRANSLATION = np.array([0.0, 0.0, 1.7])
 SGM_UNET_PREFIX = "model.diffusion_model."
+SIZE_MULTIPLE = 64          # MotionCtrl rounds the conditioning image down to multiples of 64 (its latent grid)
 
 
 class MotionCtrlError(ValueError):
@@ -36,10 +43,65 @@ class MotionCtrlError(ValueError):
 
 
 def motionctrl_rt(c2w: np.ndarray, speed: float) -> np.ndarray:
-    """Return MotionCtrl's camera input [T, 12] float32 for a clip's c2w [T, 4, 4] (translation scaled)."""
-    rt = c2w_to_motionctrl_rt(c2w)
-    rt[:, [3, 7, 11]] *= RT_TRANSLATION_SCALE * speed
-    return rt.astype(np.float32)
+    """Return the camera input [T, 12] float32 MotionCtrl's UNet takes for a clip's c2w [T, 4, 4] (OpenCV, relative to
+    the clip's anchor).
+
+    As MotionCtrl's `get_RT`: the poses as absolute world-to-camera [R | t] with frame 0 at [I | RT_FRAME0_TRANSLATION],
+    the translation column multiplied by [3, 1, 4] * speed, then made relative to frame 0 (R_rel = R_k R_0^T,
+    t_rel = t_k - R_rel t_0) and flattened row-major. Pure translations do not depend on frame 0's placement; orbits do.
+    """
+    rel = c2w_to_motionctrl_rt(c2w).reshape(-1, 3, 4)          # w2c of each frame in frame 0's camera coordinates
+    R = rel[:, :, :3]
+    t_abs = (rel[:, :, 3] + R @ RT_FRAME0_TRANSLATION) * RT_TRANSLATION_SCALE * speed
+    R_rel = R @ R[0].T
+    t_rel = t_abs - R_rel @ t_abs[0]
+    return np.concatenate([R_rel, t_rel[:, :, None]], axis=2).reshape(-1, 12).astype(np.float32)
+
+
+def generation_size(anchor_hw: tuple[int, int], settings: MotionCtrlSettings) -> tuple[int, int]:
+    """Return the (width, height) MotionCtrl generates at for an anchor of (H, W): the settings' size, or the anchor's
+    rounded down to multiples of 64. Raise MotionCtrlError when that size has another aspect ratio than the anchor."""
+    H, W = anchor_hw
+    if settings.width is None or settings.height is None:
+        if settings.width is not None or settings.height is not None:
+            raise MotionCtrlError("set both generation.motionctrl.width and height, or neither (null: the anchor's "
+                                  "size rounded down to multiples of 64)")
+        w, h = W - W % SIZE_MULTIPLE, H - H % SIZE_MULTIPLE
+        if min(w, h) == 0:
+            raise MotionCtrlError(f"the frames are {W}x{H}: MotionCtrl needs at least 64 pixels a side; raise "
+                                  "input.width and input.height")
+        return w, h
+    w, h = settings.width, settings.height
+    if abs((w / h) / (W / H) - 1.0) > 0.02:
+        raise MotionCtrlError(f"generation.motionctrl.width x height = {w}x{h} has another aspect ratio than the "
+                              f"frames ({W}x{H}): MotionCtrl would see a centre crop the other stages do not; set both "
+                              "to null (the frames' size rounded to multiples of 64) or to a size of the same aspect")
+    return w, h
+
+
+def conditioning_image(anchor: np.ndarray, width: int, height: int):
+    """Return the anchor [H, W, 3] uint8 as the PIL image MotionCtrl conditions on at width x height.
+
+    MotionCtrl's `--transform` as the published LiftImage3D script applies it: resize (bilinear) so that the image
+    covers width x height keeping its aspect, centre crop; then, where the size is not a multiple of 64, resize
+    (bicubic) to the multiple below. For an anchor of the target's aspect this is a plain resize.
+    """
+    from PIL import Image
+
+    image = Image.fromarray(anchor)
+    w, h = image.size
+    if h * width == w * height:
+        h_resize, w_resize = height, width
+    elif h / height > w / width:
+        h_resize, w_resize = int(width * h / w), width
+    else:
+        h_resize, w_resize = height, int(height * w / h)
+    image = image.resize((w_resize, h_resize), Image.BILINEAR)
+    top, left = int(round((h_resize - height) / 2.0)), int(round((w_resize - width) / 2.0))
+    image = image.crop((left, top, left + width, top + height))
+    if height % SIZE_MULTIPLE or width % SIZE_MULTIPLE:
+        image = image.resize((width - width % SIZE_MULTIPLE, height - height % SIZE_MULTIPLE), Image.BICUBIC)
+    return image
 
 
 # --- the Camera Motion Control Module ---------------------------------------------------------------------------
@@ -180,19 +242,33 @@ def diffusers_to_sgm(unet) -> dict[str, torch.Tensor]:
     return {SGM_UNET_PREFIX + sgm: state[d].clone() for sgm, d in names.items()}
 
 
-def sgm_to_diffusers(state_dict: dict[str, torch.Tensor], unet) -> dict[str, torch.Tensor]:
+def _missing_camera_control(names: list[str], source: str) -> MotionCtrlError | None:
+    """The error for weights that lack cc_projection keys (a plain SVD UNet), or None when they have all of them."""
+    missing = sorted(k for k in names if ".cc_projection." in k)
+    if not missing:
+        return None
+    return MotionCtrlError(f"{source} has no camera-control weights for {len(missing)} cc_projection keys "
+                           f"({missing[:4]}{' ...' if len(missing) > 4 else ''}): it is a plain SVD UNet, not "
+                           "MotionCtrl's; point generation.motionctrl.checkpoint at motionctrl_svd.ckpt")
+
+
+def sgm_to_diffusers(state_dict: dict[str, torch.Tensor], unet, source: str = "the MotionCtrl checkpoint"
+                     ) -> dict[str, torch.Tensor]:
     """Convert a DiffusionEngine state dict's UNet (`model.diffusion_model.*`) to `unet`'s diffusers names.
 
     Other entries (first_stage_model, conditioner, ...) are ignored: those components come from the base SVD folder.
-    Raises MotionCtrlError naming unknown UNet keys and missing ones.
+    Raises MotionCtrlError naming missing camera-control keys, or else unknown UNet keys and missing ones.
     """
     names = _sgm_names(unet)
     sgm = {k[len(SGM_UNET_PREFIX):]: v for k, v in state_dict.items() if k.startswith(SGM_UNET_PREFIX)}
     unknown = sorted(set(sgm) - set(names))
     missing = sorted(set(names) - set(sgm))
+    no_control = _missing_camera_control(missing, source)
+    if no_control is not None:
+        raise no_control
     if unknown or missing:
         raise MotionCtrlError(
-            "the MotionCtrl checkpoint does not fit this UNet: "
+            f"{source} does not fit this UNet: "
             + (f"unknown keys {unknown[:8]}{' ...' if len(unknown) > 8 else ''} " if unknown else "")
             + (f"missing keys {missing[:8]}{' ...' if len(missing) > 8 else ''}" if missing else "")
         )
@@ -216,6 +292,20 @@ def load_state_dict(path: Path, allow_pickle: bool) -> dict[str, torch.Tensor]:
     return data.get("state_dict", data) if isinstance(data, dict) else data
 
 
+def weights_dtype(settings: MotionCtrlSettings) -> torch.dtype:
+    """Return the dtype the pipeline's weights load in: `settings.dtype`, or for `auto` float16 on CUDA."""
+    if settings.dtype == "auto":
+        return torch.float16 if str(settings.device).startswith("cuda") else torch.float32
+    return getattr(torch, settings.dtype)
+
+
+def _has_fp16_variant(folder: Path) -> bool:
+    """True when every weight file under `folder` has an `.fp16.` sibling (diffusers' `variant="fp16"` layout)."""
+    weights = [p for p in folder.rglob("*") if p.suffix in (".safetensors", ".bin") and ".fp16." not in p.name]
+    variants = {p.name.replace(".fp16.", ".") for p in folder.rglob("*.fp16.*")}
+    return bool(variants) and all(p.name in variants for p in weights)
+
+
 def load_pipeline(settings: MotionCtrlSettings):
     """Return a StableVideoDiffusionPipeline with camera control, from local files only (see module docstring)."""
     try:
@@ -229,17 +319,25 @@ def load_pipeline(settings: MotionCtrlSettings):
     if not (base / "model_index.json").is_file():
         raise MotionCtrlError(f"{base} is not a diffusers pipeline folder (no model_index.json); set "
                               "generation.motionctrl.base_dir to the SVD folder")
-    pipe = StableVideoDiffusionPipeline.from_pretrained(str(base), local_files_only=True)
+    dtype = weights_dtype(settings)
+    variant = "fp16" if dtype == torch.float16 and _has_fp16_variant(base) else None
+    pipe = StableVideoDiffusionPipeline.from_pretrained(str(base), local_files_only=True, torch_dtype=dtype,
+                                                        variant=variant)
     if settings.unet_dir:
         unet_dir = Path(settings.unet_dir).expanduser()
         if not unet_dir.is_dir():
             raise MotionCtrlError(f"generation.motionctrl.unet_dir {unet_dir} does not exist")
-        pipe.unet = UNetSpatioTemporalConditionModel.from_pretrained(str(unet_dir), local_files_only=True)
+        pipe.unet = UNetSpatioTemporalConditionModel.from_pretrained(str(unet_dir), local_files_only=True,
+                                                                     torch_dtype=dtype)
         add_camera_control(pipe.unet)
-        projections = load_state_dict(unet_dir / "cc_projection.safetensors", False)
+        projection_file = unet_dir / "cc_projection.safetensors"
+        projections = load_state_dict(projection_file, False) if projection_file.is_file() else {}
         missing, unexpected = pipe.unet.load_state_dict(projections, strict=False)
+        no_control = _missing_camera_control(missing, str(projection_file))
+        if no_control is not None:
+            raise no_control
         if unexpected:
-            raise MotionCtrlError(f"{unet_dir / 'cc_projection.safetensors'}: unknown keys {unexpected[:8]}")
+            raise MotionCtrlError(f"{projection_file}: unknown keys {unexpected[:8]}")
     else:
         if not settings.checkpoint:
             raise MotionCtrlError("set generation.motionctrl.checkpoint (motionctrl_svd.ckpt) or unet_dir")
@@ -248,7 +346,7 @@ def load_pipeline(settings: MotionCtrlSettings):
             raise MotionCtrlError(f"MotionCtrl checkpoint {ckpt} does not exist; put motionctrl_svd.ckpt there or "
                                   "change generation.motionctrl.checkpoint")
         add_camera_control(pipe.unet)
-        pipe.unet.load_state_dict(sgm_to_diffusers(load_state_dict(ckpt, settings.allow_pickle), pipe.unet))
+        pipe.unet.load_state_dict(sgm_to_diffusers(load_state_dict(ckpt, settings.allow_pickle), pipe.unet, str(ckpt)))
     return pipe.to(settings.device)
 
 
@@ -277,26 +375,26 @@ class MotionCtrlGenerator:
         self.settings = settings
 
     def generate(self, request: ClipRequest) -> np.ndarray:
-        from PIL import Image
-
         s = self.settings
         H, W = request.anchor.shape[:2]
         T = len(request.c2w)
+        width, height = generation_size((H, W), s)
+        image = conditioning_image(request.anchor, width, height)
         rt = torch.from_numpy(motionctrl_rt(request.c2w, s.speed))[None].to(s.device)
         camera = self.pipe.unet._motionctrl_camera
         camera.rt = rt
         try:
             frames = self.pipe(
-                Image.fromarray(cv2.resize(request.anchor, (s.width, s.height), interpolation=cv2.INTER_AREA)),
-                height=s.height, width=s.width, num_frames=T, num_inference_steps=s.steps,
-                min_guidance_scale=s.min_guidance, max_guidance_scale=s.max_guidance, fps=s.fps,
+                image, height=image.height, width=image.width, num_frames=T, num_inference_steps=s.steps,
+                min_guidance_scale=s.min_guidance, max_guidance_scale=s.max_guidance, fps=s.fps + 1,
                 motion_bucket_id=s.motion_bucket_id, noise_aug_strength=s.cond_aug, decode_chunk_size=s.decode_chunk,
                 generator=torch.Generator(device="cpu").manual_seed(request.seed), output_type="np",
             ).frames[0]
         finally:
             camera.rt = None
         out = [request.anchor]
-        for frame in np.asarray(frames)[1:]:
+        for frame in np.asarray(frames, dtype=np.float32)[1:]:
             frame8 = np.clip(np.round(frame * 255.0), 0, 255).astype(np.uint8)
-            out.append(cv2.resize(frame8, (W, H), interpolation=cv2.INTER_AREA))
+            shrink = frame8.shape[1] > W
+            out.append(cv2.resize(frame8, (W, H), interpolation=cv2.INTER_AREA if shrink else cv2.INTER_CUBIC))
         return np.stack(out)
