@@ -230,8 +230,15 @@ class MatchingSettings(Settings):
         default=False, description="flow, in a lift: take the focal the input view is assumed to have "
         "(generation.fov_x_deg) as the prior instead of self-calibrating (small generated motions hide the focal)"
     )
-    checkpoint: str | None = Field(default=None, description="mast3r: checkpoint file or model folder")
-    allow_pickle: bool = Field(default=False, description="mast3r: allow a pickled checkpoint (only for trusted files)")
+    symmetrize: bool = Field(default=False, description="match every pair both ways, (i, j) and (j, i), as dust3r's "
+                             "make_pairs(symmetrize=True) and the published code do: twice the matcher calls")
+    min_conf: float | None = Field(default=None, description="points at or below this confidence are unusable "
+                                   "(confidence 0), in the matcher's space: mast3r's is the log of its raw "
+                                   "confidence 1 + exp(x), and null means log(3), upstream's min_conf_thr = 3; flow "
+                                   "and oracle give [0, 1], and null means 0")
+    checkpoint: str | None = Field(default=None, description="mast3r: the released .pth or a model folder")
+    allow_pickle: bool = Field(default=False, description="mast3r: allow a checkpoint holding pickled objects beyond "
+                               "its model arguments (only for trusted files)")
     device: str = Field(default="cpu", description="torch device of learned matchers")
 
 

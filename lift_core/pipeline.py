@@ -133,7 +133,7 @@ def match_views(views: np.ndarray, plan: Plan, settings: MatchingSettings, K: np
     H, W = views.shape[1:3]
     settings = settings.model_copy(update={"image_size": min(settings.image_size, max(H, W))})
     matcher = make_matcher(settings)
-    pairs = pair_graph(settings.pairs, plan.predecessor)
+    pairs = pair_graph(settings.pairs, plan.predecessor, settings.symmetrize)
     done = [0]
 
     def count(i, j):

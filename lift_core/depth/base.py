@@ -50,9 +50,10 @@ def make_depth_estimator(settings: DepthSettings) -> DepthEstimator:
     if settings.backend == "onnx":
         from lift_core.depth.depth_anything import DepthAnythingOnnx
 
-        return DepthAnythingOnnx(settings.checkpoint, settings.input_size)
+        return DepthAnythingOnnx(settings.checkpoint, settings.input_size, settings.metric_max_depth)
     if settings.backend == "transformers":
         from lift_core.depth.depth_anything import DepthAnythingTransformers
 
-        return DepthAnythingTransformers(settings.checkpoint, settings.input_size, settings.device)
+        return DepthAnythingTransformers(settings.checkpoint, settings.input_size, settings.device,
+                                         settings.metric_max_depth)
     raise DepthError(f"depth.backend {settings.backend!r} is built from ground truth, not from settings")

@@ -112,7 +112,7 @@ def registration_errors(c2w_est: np.ndarray, c2w_gt: np.ndarray) -> dict:
 def run_registration_benchmark(scene: GroundTruthScene, matching: MatchingSettings, alignment: AlignmentSettings) -> dict:
     """Match and align `scene`'s frames; return the benchmark row (counts, errors, focal error, seconds)."""
     matcher = _matcher(matching, scene)
-    pairs = pair_graph(matching.pairs, scene.predecessor)
+    pairs = pair_graph(matching.pairs, scene.predecessor, matching.symmetrize)
     calls = []
     start = time.perf_counter()
     pointmaps = run_matcher(matcher, scene.images, pairs, on_pair=lambda i, j: calls.append((i, j)))

@@ -12,7 +12,8 @@ def make_matcher(settings) -> Matcher:
     if settings.backend == "flow":
         from lift_core.matching.flow import FlowMatcher
 
-        return FlowMatcher(settings.pointmap_size, settings.image_size, settings.focal_prior_px)
+        return FlowMatcher(settings.pointmap_size, settings.image_size, settings.focal_prior_px,
+                           min_conf=0.0 if settings.min_conf is None else settings.min_conf)
     if settings.backend == "mast3r":
         from lift_core.matching.mast3r import Mast3rMatcher
 

@@ -170,7 +170,8 @@ class FlowMatcher:
     weight_free = True
 
     def __init__(self, pointmap_size: int = 64, image_size: int = 512, focal_prior_px: float | None = None,
-                 min_parallax_deg: float = 1.0):
+                 min_parallax_deg: float = 1.0, min_conf: float = 0.0):
+        self.min_conf = min_conf
         self.pointmap_size = pointmap_size
         self.image_size = image_size
         self.focal_prior_px = focal_prior_px
@@ -273,6 +274,7 @@ class FlowMatcher:
                 inside = (other[..., 0] >= 0) & (other[..., 0] <= W) & (other[..., 1] >= 0) & (other[..., 1] <= H)
                 conf = (np.exp(-(e_fb / 0.5) ** 2) * np.exp(-(epi / 1.0) ** 2)
                         * np.clip(angle / self.min_parallax_deg, 0.0, 1.0) * ok * inside)
+                conf = np.where(conf > self.min_conf, conf, 0.0)
                 X = np.where(ok[..., None], X, 0.0)
                 maps.append((X.astype(np.float32), conf.astype(np.float32)))
             out.append(PairPointmaps(i, j, maps[0][0], maps[1][0], maps[0][1], maps[1][1]))

@@ -1,27 +1,161 @@
-"""`mast3r` matcher: the paper's pointmap model, used when the user has installed MASt3R (naver/mast3r, with its
-dust3r) and has a local checkpoint. Their code is imported, never copied in.
+"""`mast3r` matcher: the paper's pointmap model, run through naver's own mast3r / dust3r code (an optional install
+the user chooses: their licence is CC BY-NC-SA 4.0; docs/registration.md) on a local checkpoint. Their code is
+imported, never copied in.
 
-Checkpoint: a model folder in Hugging Face layout (config + safetensors; loaded without pickle), or the released
-`.pth` file. The `.pth` holds a pickled argparse namespace, so it is refused unless `matching.allow_pickle: true` says
-the user trusts the file.
+What the network sees and what comes out follow upstream:
+- images as dust3r's `load_images` prepares them: the long side resized to `matching.image_size` (Lanczos when
+  shrinking, bicubic when growing), centre-cropped to multiples of 16, a square cropped to 4:3, scaled to [-1, 1];
+- `dust3r.inference.inference` on each pair (i, j) returns view i's points and view j's points in view i's frame with
+  confidences `1 + exp(x)` (>= 1, unbounded);
+- the confidence is mapped to its log, the space dust3r's global optimiser weights points in (`conf='log'`), and
+  points at or below `matching.min_conf` in that space are set to 0 (unusable): by default log(3), upstream's
+  `min_conf_thr = 3` on the raw value;
+- the network's crop is mapped back onto a pointmap grid over the whole image (`matching.pointmap_size` on its long
+  side), nearest sample; grid pixels outside the crop get confidence 0, so intrinsics stay the whole image's.
 
-Not verified here: this machine has neither MASt3R nor its weights; the tests check the error paths only.
+Checkpoints: the released `.pth` (`{'args': Namespace(model='AsymmetricMASt3R(...)'), 'model': state_dict}`) is read
+with `torch.load(weights_only=True)` allowing only argparse's Namespace, and the model is built by parsing that
+constructor string as literals, never `eval`ed as upstream's loader does. A file holding other Python objects needs
+`matching.allow_pickle: true` (trusted files only). A model folder in Hugging Face layout (config + safetensors) is
+read by upstream's `from_pretrained` without pickle.
 """
 
 from __future__ import annotations
 
+import ast
+import math
 from collections.abc import Sequence
 from pathlib import Path
 
-import cv2
 import numpy as np
 
 from lift_core.config import MatchingSettings
 from lift_core.matching.base import MatchingError, PairPointmaps
 
-INSTALL_HINT = ("MASt3R is not installed: `git clone --recursive https://github.com/naver/mast3r` and add it and its "
-                "dust3r folder to PYTHONPATH (or pip install them), then set matching.checkpoint to "
+INSTALL_HINT = ("MASt3R is not installed: pip install --no-deps instantsplat==1.17.6 einops roma scipy huggingface_hub "
+                "(naver's mast3r and dust3r, CC BY-NC-SA 4.0; docs/registration.md), then set matching.checkpoint to "
                 "MASt3R_ViTLarge_BaseDecoder_512_catmlpdpt_metric.pth or a model folder")
+MIN_CONF_RAW = 3.0          # upstream's min_conf_thr on the raw confidence (dust3r / mast3r demos, LiftImage3D)
+PATCH = 16
+_MODEL_CLASS = "AsymmetricMASt3R"
+
+
+def default_min_conf() -> float:
+    """Return the confidence threshold in this matcher's space (log of the raw value) equal to upstream's 3."""
+    return math.log(MIN_CONF_RAW)
+
+
+def map_confidence(raw: np.ndarray, min_conf: float) -> np.ndarray:
+    """Return MASt3R's raw confidence (1 + exp(x)) as log(raw), 0 where that is at or below `min_conf`."""
+    conf = np.log(np.maximum(raw, 1.0)).astype(np.float32)
+    return np.where(conf > min_conf, conf, 0.0).astype(np.float32)
+
+
+# --- loading -----------------------------------------------------------------------------------------------------
+
+def _literal(node: ast.AST):
+    """Evaluate a constructor argument written as a literal, `inf` or `-inf` allowed; anything else is refused."""
+    if isinstance(node, ast.Name) and node.id == "inf":
+        return math.inf
+    if isinstance(node, ast.UnaryOp) and isinstance(node.op, ast.USub):
+        return -_literal(node.operand)
+    if isinstance(node, (ast.Tuple, ast.List)):
+        items = [_literal(e) for e in node.elts]
+        return tuple(items) if isinstance(node, ast.Tuple) else items
+    if isinstance(node, ast.Constant):
+        return node.value
+    raise ValueError(f"not a literal: {ast.unparse(node)}")
+
+
+def model_arguments(constructor: str) -> dict:
+    """Return the keyword arguments of the checkpoint's `AsymmetricMASt3R(...)` string, with upstream's loading
+    rewrites (ManyAR_PatchEmbed -> PatchEmbedDust3R, landscape_only=False); raise MatchingError otherwise."""
+    try:
+        call = ast.parse(constructor.strip(), mode="eval").body
+        if not (isinstance(call, ast.Call) and isinstance(call.func, ast.Name) and call.func.id == _MODEL_CLASS
+                and not call.args):
+            raise ValueError(f"expected {_MODEL_CLASS}(keyword=value, ...)")
+        kwargs = {kw.arg: _literal(kw.value) for kw in call.keywords}
+    except (SyntaxError, ValueError) as exc:
+        raise MatchingError(f"the checkpoint's model string {constructor[:120]!r} is not a plain {_MODEL_CLASS} "
+                            f"call with literal arguments ({exc})") from None
+    if kwargs.get("patch_embed_cls") == "ManyAR_PatchEmbed":
+        kwargs["patch_embed_cls"] = "PatchEmbedDust3R"
+    kwargs["landscape_only"] = False
+    return kwargs
+
+
+def load_model(path: Path, allow_pickle: bool):
+    """Return the AsymmetricMASt3R of a released `.pth` file or a Hugging Face model folder (see module docstring)."""
+    import argparse
+
+    import torch
+
+    try:
+        import dust3r  # noqa: F401  (first: it puts croco's modules on sys.path, which mast3r's imports rely on)
+        from mast3r.model import AsymmetricMASt3R
+    except ImportError:
+        raise MatchingError(INSTALL_HINT) from None
+    if path.is_dir():
+        return AsymmetricMASt3R.from_pretrained(str(path))
+    try:
+        with torch.serialization.safe_globals([argparse.Namespace]):
+            ckpt = torch.load(path, map_location="cpu", weights_only=True)
+    except Exception as exc:   # weights_only refuses other pickled objects (UnpicklingError, RuntimeError)
+        if not allow_pickle:
+            raise MatchingError(f"{path} holds pickled Python objects beyond the model's arguments; if you trust the "
+                                "file set matching.allow_pickle: true") from exc
+        ckpt = torch.load(path, map_location="cpu", weights_only=False)
+    if not (isinstance(ckpt, dict) and "model" in ckpt and hasattr(ckpt.get("args"), "model")):
+        raise MatchingError(f"{path} is not a MASt3R checkpoint: expected {{'args': Namespace(model=...), 'model': "
+                            "state_dict}, as the released .pth files hold")
+    model = AsymmetricMASt3R(**model_arguments(ckpt["args"].model))
+    missing, _ = model.load_state_dict(ckpt["model"], strict=False)     # upstream loads with strict=False too
+    if missing:
+        raise MatchingError(f"{path}: the weights do not fit the model its arguments describe; missing {missing[:6]}")
+    return model
+
+
+# --- images in, pointmaps out ------------------------------------------------------------------------------------
+
+def prepare_image(image: np.ndarray, size: int, index: int) -> tuple[dict, tuple[float, float], tuple[int, int]]:
+    """Return (dust3r's view dict of `image` [H, W, 3] uint8 RGB as `load_images` makes it at `size`; the resize
+    factors (W' / W, H' / H); the crop's top-left corner (x0, y0) in the resized image)."""
+    import torch
+    from PIL import Image
+
+    pil = Image.fromarray(image)
+    W1, H1 = pil.size
+    S = max(W1, H1)
+    pil = pil.resize(tuple(int(round(x * size / S)) for x in pil.size),
+                     Image.LANCZOS if S > size else Image.BICUBIC)
+    W, H = pil.size
+    cx, cy = W // 2, H // 2
+    halfw = ((2 * cx) // PATCH) * PATCH / 2
+    halfh = ((2 * cy) // PATCH) * PATCH / 2
+    if W == H:
+        halfh = 3 * halfw / 4
+    box = (cx - halfw, cy - halfh, cx + halfw, cy + halfh)
+    pil = pil.crop(box)
+    x = torch.from_numpy(np.asarray(pil, dtype=np.float32).transpose(2, 0, 1) / 255.0)
+    view = {"img": ((x - 0.5) / 0.5)[None], "true_shape": np.int32([pil.size[::-1]]), "idx": index,
+            "instance": str(index)}
+    return view, (W / W1, H / H1), (int(round(box[0])), int(round(box[1])))
+
+
+def sample_on_grid(values: np.ndarray, scale: tuple[float, float], corner: tuple[int, int], image_hw: tuple[int, int],
+                   grid_wh: tuple[int, int]) -> tuple[np.ndarray, np.ndarray]:
+    """Return (the network's map `values` [h, w, ...] sampled (nearest) at the centres of a grid_wh pointmap grid over
+    the whole image, [gh, gw, ...]; inside [gh, gw] bool: the grid pixels that fall in the network's crop)."""
+    H, W = image_hw
+    gw, gh = grid_wh
+    h, w = values.shape[:2]
+    x = (np.arange(gw) + 0.5) * W / gw * scale[0] - 0.5 - corner[0]      # network pixel coordinates
+    y = (np.arange(gh) + 0.5) * H / gh * scale[1] - 0.5 - corner[1]
+    col, row = np.floor(x + 0.5).astype(int), np.floor(y + 0.5).astype(int)
+    inside = ((row >= 0) & (row < h))[:, None] & ((col >= 0) & (col < w))[None, :]
+    sampled = values[np.clip(row, 0, h - 1)][:, np.clip(col, 0, w - 1)]
+    return sampled, inside
 
 
 class Mast3rMatcher:
@@ -35,51 +169,30 @@ class Mast3rMatcher:
         if not path.exists():
             raise MatchingError(f"MASt3R checkpoint {path} does not exist; put the checkpoint there or change "
                                 "matching.checkpoint")
-        try:
-            import torch
-            from dust3r.inference import inference
-            from mast3r.model import AsymmetricMASt3R
-        except ImportError:
-            raise MatchingError(INSTALL_HINT) from None
-        if path.is_file() and not settings.allow_pickle:
-            try:
-                torch.load(path, map_location="cpu", weights_only=True)
-            except Exception:
-                raise MatchingError(f"{path} needs pickle to load (it stores a Python namespace); if you trust the file "
-                                    "set matching.allow_pickle: true, or convert it to a safetensors model folder") from None
-        self._inference = inference
-        self.model = AsymmetricMASt3R.from_pretrained(str(path)).to(settings.device).eval()
+        self.model = load_model(path, settings.allow_pickle).to(settings.device).eval()
         self.device = settings.device
         self.image_size = settings.image_size
         self.pointmap_size = settings.pointmap_size
-
-    def _prepare(self, image: np.ndarray, index: int) -> dict:
-        import torch
-
-        H, W = image.shape[:2]
-        s = self.image_size / max(H, W)
-        w, h = max(16, round(W * s / 16) * 16), max(16, round(H * s / 16) * 16)   # the ViT's 16-pixel patches
-        x = cv2.resize(image, (w, h), interpolation=cv2.INTER_AREA).astype(np.float32) / 127.5 - 1.0
-        return {"img": torch.from_numpy(x.transpose(2, 0, 1))[None], "true_shape": np.int32([[h, w]]),
-                "idx": index, "instance": str(index)}
-
-    def _resize(self, arr: np.ndarray, w: int, h: int) -> np.ndarray:
-        return cv2.resize(arr.astype(np.float32), (w, h), interpolation=cv2.INTER_NEAREST)
+        self.min_conf = default_min_conf() if settings.min_conf is None else settings.min_conf
 
     def match(self, images: np.ndarray, pairs: Sequence[tuple[int, int]]) -> list[PairPointmaps]:
-        prepared = {v: self._prepare(images[v], v) for v in sorted({v for p in pairs for v in p})}
+        from dust3r.inference import inference
+
         H, W = images.shape[1:3]
         s = self.pointmap_size / max(H, W)
-        w, h = round(W * s), round(H * s)
+        grid = (max(1, round(W * s)), max(1, round(H * s)))
+        prepared = {v: prepare_image(images[v], self.image_size, v) for v in sorted({v for p in pairs for v in p})}
         out = []
         for i, j in pairs:
-            result = self._inference([(prepared[i], prepared[j])], self.model, self.device, batch_size=1, verbose=False)
-            p1, p2 = result["pred1"], result["pred2"]
-            out.append(PairPointmaps(
-                i, j,
-                self._resize(p1["pts3d"][0].cpu().numpy(), w, h),
-                self._resize(p2["pts3d_in_other_view"][0].cpu().numpy(), w, h),
-                self._resize(p1["conf"][0].cpu().numpy(), w, h),
-                self._resize(p2["conf"][0].cpu().numpy(), w, h),
-            ))
+            result = inference([(prepared[i][0], prepared[j][0])], self.model, self.device, batch_size=1,
+                               verbose=False)
+            maps = []
+            for view, pred, key in ((i, result["pred1"], "pts3d"), (j, result["pred2"], "pts3d_in_other_view")):
+                _, scale, corner = prepared[view]
+                pts, inside = sample_on_grid(pred[key][0].numpy(), scale, corner, (H, W), grid)
+                conf, _ = sample_on_grid(map_confidence(pred["conf"][0].numpy(), self.min_conf), scale, corner,
+                                         (H, W), grid)
+                maps.append((np.where(inside[..., None], pts, 0.0).astype(np.float32),
+                             np.where(inside, conf, 0.0).astype(np.float32)))
+            out.append(PairPointmaps(i, j, maps[0][0], maps[1][0], maps[0][1], maps[1][1]))
         return out

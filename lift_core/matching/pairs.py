@@ -6,7 +6,8 @@
 - `complete`: every pair of views.
 
 A graph is built from `predecessor` [V] (the plan's tree, -1 at the input view); a dataset read as one chain in file
-order has predecessor[i] = i - 1. Pairs are (i, j) with i the earlier view (its frame is the pair's frame).
+order has predecessor[i] = i - 1. Pairs are (i, j) with i the earlier view (its frame is the pair's frame); a
+symmetrized graph adds each pair reversed.
 """
 
 from __future__ import annotations
@@ -23,8 +24,14 @@ def chain_predecessor(num_views: int) -> np.ndarray:
     return np.arange(num_views) - 1
 
 
-def pair_graph(name: str, predecessor: np.ndarray) -> list[tuple[int, int]]:
-    """Return the pairs (i, j), i before j on the trajectory or in index order, of the graph `name`."""
+def pair_graph(name: str, predecessor: np.ndarray, symmetrize: bool = False) -> list[tuple[int, int]]:
+    """Return the pairs (i, j), i before j on the trajectory or in index order, of the graph `name`; with
+    `symmetrize`, followed by every pair reversed (j, i), as DUSt3R's make_pairs(symmetrize=True) orders them."""
+    pairs = _graph(name, predecessor)
+    return pairs + [(j, i) for i, j in pairs] if symmetrize else pairs
+
+
+def _graph(name: str, predecessor: np.ndarray) -> list[tuple[int, int]]:
     if not re.match(PAIR_GRAPH_PATTERN, name):
         raise ValueError(f"unknown pair graph {name!r}; allowed: chain, star, window-K (K >= 1), complete")
     predecessor = np.asarray(predecessor)

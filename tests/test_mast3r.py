@@ -1,0 +1,134 @@
+"""The `mast3r` matcher through naver's own network code: a tiny AsymmetricMASt3R with random weights, saved in the
+released checkpoint layout, loaded through `matching.checkpoint`, checked against upstream's own functions."""
+
+import argparse
+import dataclasses
+import math
+
+import numpy as np
+import pytest
+import torch
+from PIL import Image
+
+from lift_core.alignment import register
+from lift_core.config import AlignmentSettings, MatchingSettings, TrajectorySettings
+from lift_core.evaluation.registration import registration_errors, synthetic_source
+from lift_core.matching import MatchingError, make_matcher, pair_graph, run_matcher
+from lift_core.matching.mast3r import Mast3rMatcher, default_min_conf, map_confidence, model_arguments, prepare_image
+from lift_core.matching.oracle import OracleMatcher
+from tests.upstream import import_upstream
+
+# What the released MASt3R_ViTLarge_BaseDecoder_512_catmlpdpt_metric.pth stores in args.model, at a tiny size (the DPT
+# head needs a decoder deeper than 9 blocks).
+TINY = ("AsymmetricMASt3R(enc_depth=2, dec_depth=10, enc_embed_dim=32, dec_embed_dim=32, enc_num_heads=2, "
+        "dec_num_heads=2, pos_embed='RoPE100', img_size=(64, 64), head_type='catmlp+dpt', output_mode='pts3d+desc24', "
+        "depth_mode=('exp', -inf, inf), conf_mode=('exp', 1, inf), patch_embed_cls='ManyAR_PatchEmbed', "
+        "two_confs=True, desc_conf_mode=('exp', 0, inf))")
+
+
+class _Opaque:
+    """Something only a pickle can restore."""
+
+
+@pytest.fixture(scope="module")
+def scene():
+    return synthetic_source(0, TrajectorySettings.model_validate("tiny"), 64)     # 13 views, 64 x 64
+
+
+@pytest.fixture(scope="module")
+def checkpoint(tmp_path_factory, scene):
+    model_module = import_upstream("mast3r.model")
+    inference = import_upstream("dust3r.inference").inference
+    torch.manual_seed(0)
+    model = model_module.AsymmetricMASt3R(**model_arguments(TINY)).eval()
+    # Shift the confidence logit x (raw confidence 1 + exp(x)) so the median raw value on this scene is upstream's
+    # threshold 3: the mask then cuts through the map.
+    views = [prepare_image(scene.images[v], 64, v)[0] for v in (0, 1)]
+    raw = inference([(views[0], views[1])], model, "cpu", batch_size=1, verbose=False)["pred1"]["conf"]
+    with torch.no_grad():
+        for head in (model.downstream_head1, model.downstream_head2):
+            head.dpt.head[-1].bias[3] += math.log(2.0) - float(torch.log(raw - 1.0).median())
+    path = tmp_path_factory.mktemp("mast3r") / "mast3r_tiny.pth"
+    torch.save({"args": argparse.Namespace(model=TINY, lr=1e-4), "model": model.state_dict()}, path)
+    return path, model
+
+
+@pytest.fixture(autouse=True)
+def one_thread():
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)          # about 0.3 s a pair for the tiny model
+    yield
+    torch.set_num_threads(threads)
+
+
+def settings(path, **kw):
+    return MatchingSettings(backend="mast3r", checkpoint=str(path), image_size=64, pointmap_size=64, **kw)
+
+
+def test_released_layout_loads_without_pickle_and_unsafe_files_are_refused(checkpoint, tmp_path):
+    path, model = checkpoint
+    loaded = make_matcher(settings(path)).model
+    assert all(torch.equal(loaded.state_dict()[k], v) for k, v in model.state_dict().items())
+    assert loaded.patch_embed_cls == "PatchEmbedDust3R"              # upstream's loading rewrite
+    unsafe = {"args": argparse.Namespace(model=TINY, hook=_Opaque()), "model": model.state_dict()}
+    torch.save(unsafe, tmp_path / "unsafe.pth")
+    with pytest.raises(MatchingError, match="pickled Python objects.*allow_pickle: true"):
+        make_matcher(settings(tmp_path / "unsafe.pth"))
+    assert make_matcher(settings(tmp_path / "unsafe.pth", allow_pickle=True)).model is not None
+    torch.save({"args": argparse.Namespace(model="__import__('os').system('true')"), "model": {}}, tmp_path / "x.pth")
+    with pytest.raises(MatchingError, match="not a plain AsymmetricMASt3R call"):
+        make_matcher(settings(tmp_path / "x.pth"))
+
+
+@pytest.mark.parametrize("shape", [(70, 130), (64, 64), (30, 40)])     # wide, square (cut to 4:3), grown
+def test_images_are_prepared_as_dust3rs_load_images(tmp_path, shape):
+    image_module = import_upstream("dust3r.utils.image")
+    rng = np.random.default_rng(0)
+    image = (rng.random(shape + (3,)) * 255).astype(np.uint8)
+    Image.fromarray(image).save(tmp_path / "view.png")
+    ref = image_module.load_images([str(tmp_path / "view.png")], size=64, verbose=False)[0]
+    view, _, _ = prepare_image(image, 64, 0)
+    assert np.array_equal(view["true_shape"], ref["true_shape"])
+    assert torch.allclose(view["img"], ref["img"], atol=1e-6)
+
+
+def test_confidence_and_mask_follow_upstreams_rule_on_the_same_tensors(checkpoint, scene):
+    path, model = checkpoint
+    inference = import_upstream("dust3r.inference").inference
+    cloud_opt = import_upstream("dust3r.cloud_opt")
+    images = np.ascontiguousarray(scene.images[:2, 8:56])               # 48 x 64: the network's own grid, no crop
+    views = [prepare_image(images[v], 64, v)[0] for v in range(2)]
+    output = inference([(views[0], views[1])], model, "cpu", batch_size=1, verbose=False)
+    optimizer = cloud_opt.global_aligner(output, device="cpu", mode=cloud_opt.GlobalAlignerMode.PointCloudOptimizer)
+    masks, confs = optimizer.get_masks(), optimizer.get_conf()           # raw conf > min_conf_thr = 3; log(raw)
+    pair = Mast3rMatcher(settings(path)).match(images, [(0, 1)])[0]
+    assert 0.2 < float(masks[0].float().mean()) < 0.8                   # the threshold cuts through the map
+    for conf, mask, log_conf in ((pair.conf_i, masks[0], confs[0]), (pair.conf_j, masks[1], confs[1])):
+        assert np.array_equal(conf > 0, mask.numpy())
+        assert np.allclose(conf[mask.numpy()], log_conf.numpy()[mask.numpy()], atol=1e-6)
+    assert np.array_equal(pair.pts_i, output["pred1"]["pts3d"][0].numpy())
+    assert np.array_equal(pair.pts_j_in_i, output["pred2"]["pts3d_in_other_view"][0].numpy())
+    assert default_min_conf() == pytest.approx(math.log(3.0))
+    assert np.array_equal(map_confidence(np.array([1.0, 3.0, 3.5]), math.log(3.0)),
+                          np.array([0.0, 0.0, math.log(3.5)], np.float32))
+
+
+def test_chain_pairs_of_a_square_plan_map_the_4_3_crop_back_and_register(checkpoint, scene):
+    path, _ = checkpoint
+    pairs = pair_graph("chain", scene.predecessor, symmetrize=True)
+    assert len(pairs) == 2 * (len(scene.images) - 1)
+    calls = []
+    pointmaps = run_matcher(Mast3rMatcher(settings(path)), scene.images, pairs, on_pair=lambda i, j: calls.append(i))
+    assert len(calls) == len(pairs) == 24
+    for p in pointmaps:
+        assert p.pts_i.shape == p.pts_j_in_i.shape == (64, 64, 3) and p.conf_i.shape == (64, 64)
+        # dust3r crops a square to 4:3: the top and bottom 8 rows of the grid are outside what the network saw
+        assert not p.conf_i[:8].any() and not p.conf_i[-8:].any() and not p.pts_i[:8].any()
+        assert p.conf_i[8:-8].any() and set(np.unique(p.conf_i[p.conf_i > 0] > default_min_conf())) == {True}
+    # Random weights give no geometry: register the network's confidences and masks with the true points
+    truth = OracleMatcher(scene.depth, scene.c2w, scene.K, (64, 64)).match(scene.images, pairs)
+    mixed = [dataclasses.replace(t, conf_i=p.conf_i, conf_j=p.conf_j) for t, p in zip(truth, pointmaps)]
+    reg = register(scene.images, mixed, AlignmentSettings(iterations=50))
+    errors = registration_errors(reg.c2w, scene.c2w)
+    assert errors["rot_err_deg_max"] < 0.5 and errors["center_err_rel"] < 0.01
+    assert reg.K[0, 0] == pytest.approx(scene.K[0, 0], rel=0.01)
