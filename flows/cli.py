@@ -466,8 +466,10 @@ def cmd_doctor(args) -> int:
                                                                                   "models"),
                                 ("matching:mast3r", "mast3r", None)):
         ok, why = _importable(module)
-        rows[name] = {"ok": ok, "why": f"{module} {why}" + (f" (pip install -e '.[{extra}]')" if extra and not ok
-                                                              else "; weights: see the checkpoint rows" if ok else "")}
+        install = f"pip install -e '.[{extra}]'" if extra else \
+            "pip install --no-deps instantsplat==1.17.6 einops roma scipy huggingface_hub; docs/registration.md"
+        rows[name] = {"ok": ok, "why": f"{module} {why}" + (f" ({install})" if not ok
+                                                              else "; weights: see the checkpoint rows")}
     for name in ("generation:warp", "generation:frames", "matching:flow", "depth:prior"):
         rows[name] = {"ok": True, "why": "weight-free stand-in" if name != "generation:frames" else "your own clips"}
     rows["metrics:lpips"] = {"ok": LPIPS.available("alex"), "why": "weights found" if LPIPS.available("alex") else

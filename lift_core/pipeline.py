@@ -57,7 +57,8 @@ def unmet_requirements(config: LiftConfig) -> list[str]:
     if config.generation.backend == "frames":
         needed.append(("generation.frames_dir", config.generation.frames_dir, "a folder with a sub-folder per clip"))
     if config.depth.backend in ("onnx", "transformers"):
-        what = "a Depth Anything V2 .onnx file" if config.depth.backend == "onnx" else "a Depth Anything V2 folder"
+        what = "a Depth Anything V2 .onnx file" if config.depth.backend == "onnx" else \
+            "depth_anything_v2_vit*.pth or a Depth Anything V2 transformers folder"
         needed.append(("depth.checkpoint", config.depth.checkpoint, what))
     if config.matching.backend == "mast3r":
         needed.append(("matching.checkpoint", config.matching.checkpoint, "a MASt3R checkpoint file or folder"))

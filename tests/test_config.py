@@ -19,7 +19,7 @@ def test_shipped_presets_load():
     assert {"cpu-small", "paper"} <= set(preset_names())
     paper = load_config("paper")
     assert paper.trajectory.frames_per_clip == 16 and paper.trajectory.levels == 2
-    assert (paper.render.width, paper.render.height) == (1024, 576)
+    assert (paper.input.width, paper.input.height) == (1024, 576)
     assert (paper.training.batch_views, paper.training.input_view_weight) == (2, 51)
     small = load_config("cpu-small")
     assert small.trajectory.frames_per_clip == 6 and small.name == "cpu-small"

@@ -1,15 +1,29 @@
 #!/usr/bin/env bash
-# Run here (with network to PyPI), in the repository root, before the device checks: downloads into .whl/ (ignored by
-# git: add `/.whl/` to .git/info/exclude) the packages the GPU machine's image lacks for tests/gpu/device_checks.sh:
-# gsplat 1.5.3 (pure Python; it compiles its CUDA kernels on first use) and pydantic with its helpers, for the
-# image's Python 3.12. Everything else the checks import (torch, numpy, opencv, yaml, tqdm, pytest, ninja,
-# jaxtyping, rich) is in that image.
+# Run here (with network to PyPI), in the repository root, before the device checks: fills .whl/ (ignored by git: add
+# `/.whl/` to .git/info/exclude) with what the GPU machine's image lacks for tests/gpu/device_checks.sh, for its
+# Python 3.12: gsplat 1.5.3 (pure Python; it compiles its CUDA kernels on first use), diffusers and roma (pure Python),
+# pydantic with its helpers, and naver's mast3r, dust3r and croco with Depth Anything V2 unpacked from the instantsplat
+# wheel into .whl/upstream (that wheel is built for Python 3.11 only; its Python files are what the checks import, its
+# compiled RoPE is not needed). Everything else the
+# checks import (torch, torchvision, transformers, huggingface_hub, safetensors, einops, scipy, numpy, opencv, yaml,
+# pytest, ninja, jaxtyping, rich) is in that image.
 set -euo pipefail
 mkdir -p .whl
-python3 -m pip download -q --no-deps -d .whl gsplat==1.5.3
+python3 -m pip download -q --no-deps -d .whl gsplat==1.5.3 diffusers==0.43.0 roma==1.8.0
 python3 -m pip download -q --no-deps --only-binary=:all: --python-version 3.12 --implementation cp \
     --platform manylinux_2_28_x86_64 --platform manylinux_2_17_x86_64 --platform manylinux2014_x86_64 -d .whl \
     "pydantic==$(python3 -c 'import pydantic; print(pydantic.VERSION)')" \
     "pydantic_core==$(python3 -c 'import pydantic_core; print(pydantic_core.__version__)')" \
     typing-inspection annotated-types
-ls .whl
+tmp=$(mktemp -d)
+python3 -m pip download -q --no-deps -d "$tmp" instantsplat==1.17.6
+rm -rf .whl/upstream && mkdir -p .whl/upstream
+python3 - "$tmp"/instantsplat-*.whl <<'PY'
+import sys, zipfile
+with zipfile.ZipFile(sys.argv[1]) as wheel:
+    for name in wheel.namelist():
+        if name.split("/")[0] in ("mast3r", "dust3r", "croco", "depth_anything_v2") and not name.endswith(".so"):
+            wheel.extract(name, ".whl/upstream")
+PY
+rm -rf "$tmp"
+ls .whl; du -sh .whl

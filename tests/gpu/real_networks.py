@@ -1,0 +1,288 @@
+"""The paper's networks and training on a GPU, one step a call, one JSON line a step (tests/gpu/device_checks.sh runs
+every step under its own time limit):
+
+  python tests/gpu/real_networks.py STEP [--device cuda] [--tiny]
+
+STEP is one of:
+- `motionctrl`: one clip of the official plan (the right orbit, 16 frames) at 1024 x 576 with the `paper` preset's
+  MotionCtrl settings (50 steps, float16 on CUDA), conditioned on the bundled photo;
+- `mast3r`: the official plan's 240 chain pairs, symmetrized as the preset does (480 inferences), at 448 px;
+- `depth`: Depth Anything V2 (vitl) on the plan's 241 views at the preset's input size;
+- `training`: the `paper` preset's training settings (gsplat) on a synthetic scene's views, for a time budget.
+
+Weights come from the environment: LIFT3D_SVD_DIR and LIFT3D_MOTIONCTRL_CKPT (MotionCtrl-SVD), LIFT3D_MAST3R_CKPT,
+LIFT3D_DA2_CKPT. A network whose weights are absent runs with random weights of the same architecture, built through
+the same code (its seconds and memory are the real network's; its outputs mean nothing), and its line names the
+missing variables. `--tiny` shrinks every network and input so that the script runs on a CPU in seconds
+(tests/test_gpu_script.py keeps it working).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import os
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+
+REPO = Path(__file__).resolve().parents[2]
+sys.path.insert(0, str(REPO))
+
+from lift_core.config import MatchingSettings, TrajectorySettings, load_config  # noqa: E402
+from lift_core.trajectory import plan_trajectory  # noqa: E402
+
+# The released MASt3R_ViTLarge_BaseDecoder_512_catmlpdpt_metric.pth's architecture (naver/mast3r README).
+MAST3R_LARGE = ("AsymmetricMASt3R(pos_embed='RoPE100', patch_embed_cls='ManyAR_PatchEmbed', img_size=(512, 512), "
+                "head_type='catmlp+dpt', output_mode='pts3d+desc24', depth_mode=('exp', -inf, inf), "
+                "conf_mode=('exp', 1, inf), enc_embed_dim=1024, enc_depth=24, enc_num_heads=16, dec_embed_dim=768, "
+                "dec_depth=12, dec_num_heads=12, two_confs=True)")
+MAST3R_TINY = ("AsymmetricMASt3R(pos_embed='RoPE100', patch_embed_cls='ManyAR_PatchEmbed', img_size=(64, 64), "
+               "head_type='catmlp+dpt', output_mode='pts3d+desc24', depth_mode=('exp', -inf, inf), "
+               "conf_mode=('exp', 1, inf), enc_embed_dim=32, enc_depth=2, enc_num_heads=2, dec_embed_dim=32, "
+               "dec_depth=10, dec_num_heads=2, two_confs=True)")
+# stable-video-diffusion-img2vid's scheduler (scheduler/scheduler_config.json).
+SVD_SCHEDULER = dict(beta_start=0.00085, beta_end=0.012, beta_schedule="scaled_linear", prediction_type="v_prediction",
+                     use_karras_sigmas=True, sigma_min=0.002, sigma_max=700.0, steps_offset=1,
+                     timestep_spacing="leading", timestep_type="continuous", interpolation_type="linear")
+
+
+def missing(*names: str) -> list[str]:
+    return [n for n in names if not os.environ.get(n) or not Path(os.environ[n]).exists()]
+
+
+def memory_gib(device: str) -> float | None:
+    return round(torch.cuda.max_memory_allocated() / 2**30, 2) if device.startswith("cuda") else None
+
+
+def synchronize(device: str) -> None:
+    if device.startswith("cuda"):
+        torch.cuda.synchronize()
+
+
+def photo(width: int, height: int) -> np.ndarray:
+    """The bundled photo, stretched to width x height (lift_core.images needs the Zarr store, absent on a GPU image)."""
+    import cv2
+
+    image = cv2.cvtColor(cv2.imread(str(REPO / "docs" / "examples" / "coffee.png")), cv2.COLOR_BGR2RGB)
+    return cv2.resize(image, (width, height), interpolation=cv2.INTER_AREA)
+
+
+def random_frames(count: int, width: int, height: int, seed: int = 0) -> np.ndarray:
+    """Smooth random frames: content does not change a network's time."""
+    import cv2
+
+    rng = np.random.default_rng(seed)
+    small = (rng.random((count, 9, 16, 3)) * 255).astype(np.uint8)
+    return np.stack([cv2.resize(f, (width, height), interpolation=cv2.INTER_CUBIC) for f in small])
+
+
+# --- steps ---------------------------------------------------------------------------------------------------------
+
+def random_svd_pipeline(tiny: bool, dtype: torch.dtype, device: str):
+    """stable-video-diffusion-img2vid's architecture (diffusers' defaults, OpenCLIP ViT-H/14) with random weights."""
+    from diffusers import (
+        AutoencoderKLTemporalDecoder,
+        EulerDiscreteScheduler,
+        StableVideoDiffusionPipeline,
+        UNetSpatioTemporalConditionModel,
+    )
+    from transformers import CLIPImageProcessor, CLIPVisionConfig, CLIPVisionModelWithProjection
+
+    torch.manual_seed(0)
+    with torch.device(device):
+        if tiny:
+            unet = UNetSpatioTemporalConditionModel(
+                sample_size=8, in_channels=8, out_channels=4, block_out_channels=(32, 64), layers_per_block=1,
+                down_block_types=("CrossAttnDownBlockSpatioTemporal", "DownBlockSpatioTemporal"),
+                up_block_types=("UpBlockSpatioTemporal", "CrossAttnUpBlockSpatioTemporal"), addition_time_embed_dim=8,
+                projection_class_embeddings_input_dim=24, cross_attention_dim=32, num_attention_heads=(2, 4),
+                num_frames=4)
+            vae = AutoencoderKLTemporalDecoder(block_out_channels=(32, 32), layers_per_block=1,
+                                               down_block_types=("DownEncoderBlock2D", "DownEncoderBlock2D"))
+            clip = CLIPVisionConfig(hidden_size=32, projection_dim=32, num_hidden_layers=2, num_attention_heads=2,
+                                    image_size=224, patch_size=56, intermediate_size=37)
+        else:
+            unet, vae = UNetSpatioTemporalConditionModel(), AutoencoderKLTemporalDecoder()
+            clip = CLIPVisionConfig(hidden_size=1280, intermediate_size=5120, num_hidden_layers=32,
+                                    num_attention_heads=16, patch_size=14, image_size=224, projection_dim=1024,
+                                    hidden_act="gelu")
+        encoder = CLIPVisionModelWithProjection(clip)
+    pipe = StableVideoDiffusionPipeline(vae=vae, image_encoder=encoder, unet=unet,
+                                        scheduler=EulerDiscreteScheduler(**SVD_SCHEDULER),
+                                        feature_extractor=CLIPImageProcessor(crop_size=224, size=224))
+    return pipe.to(device=device, dtype=dtype)
+
+
+def step_motionctrl(args) -> dict:
+    from lift_core.generation.base import clip_request
+    from lift_core.generation.motionctrl import MotionCtrlGenerator, add_camera_control, load_pipeline, weights_dtype
+
+    settings = load_config("paper").generation.motionctrl.model_copy(update={"device": args.device})
+    absent = missing("LIFT3D_SVD_DIR", "LIFT3D_MOTIONCTRL_CKPT")
+    if args.tiny:
+        settings = settings.model_copy(update={"steps": 2})
+    width, height = (128, 64) if args.tiny else (1024, 576)
+    trajectory = TrajectorySettings.model_validate({"preset": "official", "frames_per_clip": 4 if args.tiny else 16})
+    plan = plan_trajectory(trajectory)
+    start = time.perf_counter()
+    if absent:
+        pipe = random_svd_pipeline(args.tiny, weights_dtype(settings), args.device)
+        add_camera_control(pipe.unet)
+    else:
+        pipe = load_pipeline(settings.model_copy(update={"base_dir": os.environ["LIFT3D_SVD_DIR"],
+                                                         "checkpoint": os.environ["LIFT3D_MOTIONCTRL_CKPT"]}))
+    synchronize(args.device)
+    loaded = time.perf_counter()
+    frames = MotionCtrlGenerator(pipe, settings).generate(
+        clip_request(plan, plan.clip("right"), photo(width, height), np.eye(3), seed=42))
+    synchronize(args.device)
+    return {"weights": "random" if absent else "real", "missing": absent, "frames": list(frames.shape),
+            "dtype": str(pipe.unet.dtype), "steps": settings.steps, "load_seconds": round(loaded - start, 1),
+            "clip_seconds": round(time.perf_counter() - loaded, 1), "max_memory_gib": memory_gib(args.device),
+            "mean_abs_change": round(float(np.abs(frames[-1].astype(int) - frames[0]).mean()), 2)}
+
+
+def step_mast3r(args) -> dict:
+    from lift_core.matching import pair_graph, run_matcher
+    from lift_core.matching.mast3r import Mast3rMatcher, model_arguments
+
+    absent = missing("LIFT3D_MAST3R_CKPT")
+    preset = load_config("paper").matching
+    trajectory = TrajectorySettings.model_validate("tiny" if args.tiny else "official")
+    plan = plan_trajectory(trajectory)
+    size = 64 if args.tiny else preset.image_size
+    with tempfile.TemporaryDirectory() as tmp:
+        if absent:
+            import dust3r  # noqa: F401
+            from mast3r.model import AsymmetricMASt3R
+
+            torch.manual_seed(0)
+            constructor = MAST3R_TINY if args.tiny else MAST3R_LARGE
+            model = AsymmetricMASt3R(**model_arguments(constructor))
+            checkpoint = Path(tmp) / "mast3r_random.pth"
+            torch.save({"args": argparse.Namespace(model=constructor), "model": model.state_dict()}, checkpoint)
+            del model
+        else:
+            checkpoint = Path(os.environ["LIFT3D_MAST3R_CKPT"])
+        settings = preset.model_copy(update={"checkpoint": str(checkpoint), "device": args.device, "image_size": size,
+                                             "allow_pickle": False})
+        start = time.perf_counter()
+        matcher = Mast3rMatcher(MatchingSettings.model_validate(settings.model_dump()))
+        synchronize(args.device)
+        loaded = time.perf_counter()
+    H, W = (48, 64) if args.tiny else (576, 1024)
+    pairs = pair_graph(settings.pairs, plan.predecessor, settings.symmetrize)
+    pointmaps = run_matcher(matcher, random_frames(plan.num_views, W, H), pairs)
+    synchronize(args.device)
+    seconds = time.perf_counter() - loaded
+    return {"weights": "random" if absent else "real", "missing": absent, "views": plan.num_views,
+            "pairs": len(pairs), "image_size": size, "pointmap": list(pointmaps[0].conf_i.shape),
+            "load_seconds": round(loaded - start, 1), "match_seconds": round(seconds, 1),
+            "seconds_per_pair": round(seconds / len(pairs), 4), "max_memory_gib": memory_gib(args.device)}
+
+
+def step_depth(args) -> dict:
+    from lift_core.depth import make_depth_estimator
+
+    absent = missing("LIFT3D_DA2_CKPT")
+    preset = load_config("paper").depth
+    views = 13 if args.tiny else 241
+    with tempfile.TemporaryDirectory() as tmp:
+        if absent:
+            sys.path.insert(0, str(REPO / "tests"))
+            from upstream import import_upstream
+
+            dpt = import_upstream("depth_anything_v2.dpt")
+            torch.manual_seed(0)
+            model = (dpt.DepthAnythingV2(encoder="vits", features=16, out_channels=[8, 16, 32, 32]) if args.tiny else
+                     dpt.DepthAnythingV2(encoder="vitl", features=256, out_channels=[256, 512, 1024, 1024]))
+            checkpoint = Path(tmp) / "depth_anything_v2_random.pth"
+            torch.save(model.state_dict(), checkpoint)
+            del model
+        else:
+            checkpoint = Path(os.environ["LIFT3D_DA2_CKPT"])
+        settings = preset.model_copy(update={"checkpoint": str(checkpoint), "device": args.device,
+                                             "input_size": 70 if args.tiny else preset.input_size})
+        start = time.perf_counter()
+        estimator = make_depth_estimator(settings)
+    synchronize(args.device)
+    loaded = time.perf_counter()
+    H, W = (45, 80) if args.tiny else (576, 1024)
+    for frame in random_frames(views, W, H):
+        out = estimator.estimate(frame)
+    synchronize(args.device)
+    seconds = time.perf_counter() - loaded
+    return {"weights": "random" if absent else "real", "missing": absent, "views": views, "map": list(out.map.shape),
+            "load_seconds": round(loaded - start, 1), "seconds": round(seconds, 1),
+            "seconds_per_view": round(seconds / views, 4), "max_memory_gib": memory_gib(args.device)}
+
+
+def step_training(args) -> dict:
+    from lift_core.alignment import merge_point_cloud
+    from lift_core.evaluation.registration import synthetic_source
+    from lift_core.splatting.gaussians import from_points
+    from lift_core.splatting.trainer import Trainer, TrainView, scene_extent
+
+    settings = load_config("paper").training.model_copy(update={"device": args.device})
+    if args.tiny:
+        settings = settings.model_copy(update={"vanilla_iterations": 5, "distortion_iterations": 5, "eval_every": 5})
+    trajectory = TrajectorySettings.model_validate({"preset": "small", "frames_per_clip": 4})
+    plan = plan_trajectory(trajectory)
+    scene = synthetic_source(0, trajectory, 32 if args.tiny else 384)
+    held_out = set(range(5, plan.num_views, 10))
+
+    def view(v: int) -> TrainView:
+        return TrainView(torch.from_numpy(scene.images[v]).float() / 255, torch.from_numpy(scene.c2w[v]).float(),
+                         torch.from_numpy(scene.K).float(), torch.from_numpy(plan.stamps[v]).float(),
+                         torch.from_numpy(scene.depth[v]).float(), v == 0)
+
+    train = [v for v in range(plan.num_views) if v not in held_out]
+    voxel = (0.05 if args.tiny else 0.005) * float(np.median(scene.depth[scene.depth > 0]))
+    points, colours = merge_point_cloud(scene.images[train], scene.c2w[train], scene.K, scene.depth[train],
+                                        np.ones_like(scene.depth[train]), 0.5, voxel)
+    trainer = Trainer(from_points(points, colours), [view(v) for v in train], settings,
+                      scene_extent(scene.c2w[:, :3, 3], 0.5), eval_views=[view(v) for v in sorted(held_out)])
+    start = time.perf_counter()
+    gaussians, log = trainer.train(max_seconds=args.seconds)
+    synchronize(args.device)
+    seconds = time.perf_counter() - start
+    last = log["eval"][-1] if log["eval"] else {}
+    return {"device": log["device"], "views": len(train), "held_out": len(held_out), "size": list(scene.images.shape[1:3]),
+            "iterations": trainer.step, "planned": settings.vanilla_iterations + settings.distortion_iterations,
+            "seconds": round(seconds, 1), "iterations_per_second": round(trainer.step / seconds, 2),
+            "gaussians": len(gaussians), "held_out_psnr": None if "psnr" not in last else round(last["psnr"], 2),
+            "max_memory_gib": memory_gib(args.device)}
+
+
+STEPS = {"motionctrl": step_motionctrl, "mast3r": step_mast3r, "depth": step_depth, "training": step_training}
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("step", choices=sorted(STEPS))
+    parser.add_argument("--device", default="cuda")
+    parser.add_argument("--tiny", action="store_true", help="tiny networks and inputs, for a CPU")
+    parser.add_argument("--seconds", type=float, default=90.0, help="training: time budget")
+    args = parser.parse_args()
+    if args.device.startswith("cuda"):
+        if not torch.cuda.is_available():
+            raise SystemExit("no CUDA device: run with --device cpu --tiny on a machine without one")
+        torch.cuda.reset_peak_memory_stats()
+    start = time.perf_counter()
+    try:
+        row = {"step": args.step, "status": "ok", **STEPS[args.step](args)}
+    except Exception as exc:        # one line per step, whatever went wrong: the next step still runs
+        row = {"step": args.step, "status": "failed", "error": f"{type(exc).__name__}: {str(exc)[:500]}"}
+    row["wall_seconds"] = round(time.perf_counter() - start, 1)
+    print(json.dumps(row, default=lambda x: None if isinstance(x, float) and not math.isfinite(x) else str(x)),
+          flush=True)
+
+
+if __name__ == "__main__":
+    main()

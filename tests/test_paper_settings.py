@@ -1,0 +1,69 @@
+"""docs/paper-settings.md and configs/paper.yaml say the same thing: every setting the paper run uses has a row with
+the preset's value, and every row names a setting the preset has."""
+
+import re
+from pathlib import Path
+
+import yaml
+
+from lift_core.config import TrajectorySettings, load_config
+
+REPO = Path(__file__).resolve().parent.parent
+
+NOT_USED = ("name", "render", "scene", "distortion")      # the table says these sections are not used by this run
+
+
+def _leaves(data: dict, prefix: str = ""):
+    for key, value in data.items():
+        if isinstance(value, dict):
+            yield from _leaves(value, f"{prefix}{key}.")
+        else:
+            yield f"{prefix}{key}", value
+
+
+def _table_rows() -> dict[str, str]:
+    text = (REPO / "docs" / "paper-settings.md").read_text()
+    section = text[text.index("## Every setting"):]
+    rows = re.findall(r"^\| `([a-z_.]+)` \| `([^`]*)` \|", section, flags=re.M)
+    assert len(rows) == len({key for key, _ in rows}), "a setting is listed twice"
+    return dict(rows)
+
+
+def _parse(cell: str):
+    value = yaml.safe_load(cell)
+    if isinstance(value, str):          # YAML 1.1 reads 1e-3 as a string
+        try:
+            return float(value)
+        except ValueError:
+            return value
+    return value
+
+
+def _same(a, b) -> bool:
+    if isinstance(a, (list, tuple)) and isinstance(b, (list, tuple)):
+        return len(a) == len(b) and all(_same(x, y) for x, y in zip(a, b))
+    if isinstance(a, (int, float)) and isinstance(b, (int, float)) and not isinstance(a, bool):
+        return abs(a - b) <= 1e-12 * max(1.0, abs(b))
+    return a == b
+
+
+def test_every_setting_of_the_paper_preset_is_in_the_table_with_its_value():
+    config = load_config("paper")
+    rows = _table_rows()
+    assert rows.pop("trajectory") == "official" and config.trajectory == TrajectorySettings.model_validate("official")
+    settings = {key: value for key, value in _leaves(config.model_dump(mode="json"))
+                if key.split(".")[0] not in NOT_USED and not key.startswith("trajectory.")}
+    assert sorted(set(settings) - set(rows)) == [], "settings of the preset missing from docs/paper-settings.md"
+    assert sorted(set(rows) - set(settings)) == [], "rows of docs/paper-settings.md that are no setting"
+    wrong = {key: (rows[key], settings[key]) for key in settings if not _same(_parse(rows[key]), settings[key])}
+    assert wrong == {}, "table value != preset value"
+
+
+def test_the_table_would_catch_a_drifted_value():
+    # The same comparison on a preset with one value changed finds exactly that value.
+    rows = _table_rows()
+    drifted = load_config("paper").model_dump(mode="json")
+    drifted["generation"]["motionctrl"]["speed"] = 1.0
+    settings = dict(_leaves(drifted))
+    assert [k for k in rows if k != "trajectory" and not _same(_parse(rows[k]), settings[k])] == \
+        ["generation.motionctrl.speed"]
