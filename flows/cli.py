@@ -52,7 +52,7 @@ def cmd_plan(args) -> int:
 
 def cmd_synth(args) -> int:
     from lift_core.config import SceneSettings
-    from lift_core.synthetic import write_scene_folder
+    from lift_core.evaluation.datasets import write_scene_folder
 
     out = Path(args.out)
     if (out / "images").is_dir() and any((out / "images").iterdir()) and not args.overwrite:
@@ -445,7 +445,7 @@ def cmd_doctor(args) -> int:
     import torch
 
     from lift_core.config import LiftConfig
-    from lift_core.evaluation.metrics import LPIPS
+    from lift_core.splatting.losses import LPIPS
 
     config = load_config(args.config) if args.config else LiftConfig()
     cuda = torch.cuda.is_available()

@@ -14,7 +14,8 @@ from typing import Any, Literal
 import yaml
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
 
-from lift_core.matching.pairs import PAIR_GRAPH_PATTERN
+# The pair graphs lift_core.matching.pairs builds, named as DUSt3R names its scene graphs.
+PAIR_GRAPH_PATTERN = r"^(chain|star|complete|window-[1-9][0-9]*)$"
 
 
 class ConfigError(ValueError):

@@ -14,7 +14,7 @@ import trimesh
 
 from lift_core.cameras import c2w_to_nerfstudio, interpolate_pose
 from lift_core.splatting.gaussians import Gaussians
-from lift_core.splatting.trainer import TrainView, render_view
+from lift_core.splatting.render import View, render_view
 from lift_core.trajectory import Plan
 
 
@@ -74,7 +74,7 @@ def render_path(gaussians: Gaussians, path: np.ndarray, K: np.ndarray, width: in
     blank = torch.zeros(height, width, 3)
     with torch.no_grad():
         for f, c2w in enumerate(path):
-            view = TrainView(blank, torch.from_numpy(c2w).float(), torch.from_numpy(np.asarray(K)).float())
+            view = View(blank, torch.from_numpy(c2w).float(), torch.from_numpy(np.asarray(K)).float())
             rgb = render_view(gaussians, view, bg).rgb.clamp(0, 1)
             frames[f] = (rgb.numpy() * 255 + 0.5).astype(np.uint8)
             if on_frame is not None:

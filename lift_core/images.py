@@ -8,12 +8,16 @@ Accepted: an 8-bit RGB (or BGR-stored) PNG, JPEG, WebP, TIFF or BMP that decodes
 
 from __future__ import annotations
 
+import hashlib
 from pathlib import Path
 
 import cv2
 import numpy as np
 
-from lift_core.store import content_digest
+
+def content_digest(data: bytes) -> str:
+    """SHA-256 hex digest of raw bytes (an input image file): the key of its group in the store."""
+    return hashlib.sha256(data).hexdigest()
 
 
 class ImageError(ValueError):

@@ -33,7 +33,8 @@ from lift_core.generation.base import FrameGenerator, generate_checked
 from lift_core.matching import make_matcher, pair_graph, run_matcher
 from lift_core.matching.base import PairPointmaps
 from lift_core.splatting.gaussians import Gaussians, from_points
-from lift_core.splatting.trainer import Trainer, TrainView, scene_extent, training_device
+from lift_core.splatting.render import View
+from lift_core.splatting.trainer import Trainer, scene_extent, training_device
 from lift_core.trajectory import Clip, Plan
 
 
@@ -177,8 +178,8 @@ def calibrate_views(mono: np.ndarray, kind: str, coarse_depth: np.ndarray, conf:
 
 @dataclass
 class TrainingData:
-    views: list[TrainView]
-    eval_views: list[TrainView]
+    views: list[View]
+    eval_views: list[View]
     extent: float
 
 
@@ -190,7 +191,7 @@ def training_data(images: np.ndarray, c2w: np.ndarray, K_pointmap: np.ndarray, p
     K = torch.from_numpy(scale_intrinsics(K_pointmap, pointmap_size, (W, H))).float()
     views, held_out = [], []
     for v in range(len(images)):
-        view = TrainView(torch.from_numpy(images[v]).float() / 255.0, torch.from_numpy(c2w[v]).float(), K,
+        view = View(torch.from_numpy(images[v]).float() / 255.0, torch.from_numpy(c2w[v]).float(), K,
                          torch.from_numpy(plan.stamps[v]).float(), torch.from_numpy(depth[v]).float(), v == 0)
         hold = settings.holdout_every > 0 and v > 0 and v % settings.holdout_every == 0
         (held_out if hold else views).append(view)

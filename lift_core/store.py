@@ -12,7 +12,6 @@ writer, and parallel writers use different groups.
 
 from __future__ import annotations
 
-import hashlib
 from pathlib import Path
 
 import numpy as np
@@ -24,11 +23,6 @@ FAST_CODEC = BloscCodec(cname="lz4", clevel=5, shuffle="bitshuffle")
 
 class IncompleteError(RuntimeError):
     """A group was read before its writer marked it complete (crashed or still running)."""
-
-
-def content_digest(data: bytes) -> str:
-    """SHA-256 hex digest of raw bytes (an input image file): the key of its group."""
-    return hashlib.sha256(data).hexdigest()
 
 
 class Store:

@@ -9,13 +9,12 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 from functools import lru_cache
-from pathlib import Path
 
 import cv2
 import numpy as np
 
 from lift_core.cameras import intrinsics_from_fov, pixel_rays
-from lift_core.config import RenderSettings, SceneSettings, TrajectorySettings
+from lift_core.config import RenderSettings, SceneSettings
 
 _EPS = 1e-6
 _LIGHT = np.array([0.4, -0.8, -0.45]) / np.linalg.norm([0.4, -0.8, -0.45])  # towards the light (up, left, back)
@@ -212,34 +211,3 @@ def render(scene: Scene, c2w: np.ndarray, K: np.ndarray, settings: RenderSetting
     depth = np.where(valid, depth, 0.0).astype(np.float32).reshape(H, W)
     rgb8 = np.clip(np.round(rgb * 255.0), 0, 255).astype(np.uint8)
     return Render(rgb8, depth, valid.reshape(H, W))
-
-
-def write_scene_folder(out: str | Path, scene_settings: SceneSettings, trajectory: TrajectorySettings,
-                       settings: RenderSettings) -> dict:
-    """Render scene `scene_settings` at every view of the trajectory's plan into `out` as a scene folder: images/NNNN.png,
-    depth/NNNN.npy (z-depth float32, 0 = invalid), sparse/0 (COLMAP text cameras) and scene.json; return scene.json's
-    contents. This is the `synthetic` dataset kind of the evaluation."""
-    import json
-
-    from lift_core.evaluation.colmap import write_colmap_text
-    from lift_core.trajectory import plan_trajectory
-
-    out = Path(out)
-    scene = make_scene(scene_settings)
-    plan = plan_trajectory(trajectory)
-    K = default_intrinsics(settings)
-    (out / "images").mkdir(parents=True, exist_ok=True)
-    (out / "depth").mkdir(exist_ok=True)
-    names = []
-    for v in range(plan.num_views):
-        view = render(scene, plan.c2w[v], K, settings)
-        name = f"{v:04d}.png"
-        cv2.imwrite(str(out / "images" / name), cv2.cvtColor(view.rgb, cv2.COLOR_RGB2BGR))
-        np.save(out / "depth" / f"{v:04d}.npy", view.depth)
-        names.append(name)
-    write_colmap_text(out / "sparse" / "0", names, plan.c2w, K, settings.width, settings.height)
-    meta = {"scene": scene_settings.seed, "views": plan.num_views, "size": [settings.width, settings.height],
-            "plan": plan.summary(), "depth": "z-depth float32 .npy, 0 = invalid", "stamps": plan.stamps.tolist(),
-            "clip_of_view": list(plan.clip_of_view)}
-    (out / "scene.json").write_text(json.dumps(meta, indent=1))
-    return meta

@@ -17,10 +17,10 @@ from lift_core import pipeline
 from lift_core.alignment import register
 from lift_core.config import InputSettings, LiftConfig
 from lift_core.generation.frames import VIDEO_SUFFIXES
-from lift_core.images import ImageError, fit_to_size, read_input_image
+from lift_core.images import ImageError, content_digest, fit_to_size, read_input_image
 from lift_core.matching.base import PairPointmaps
 from lift_core.splatting.gaussians import PARAMS, Gaussians
-from lift_core.store import Store, content_digest
+from lift_core.store import Store
 from lift_core.trajectory import plan_trajectory
 from tasks.progress import ProgressBar
 from tasks.workspace import StageCache, StageRef, Workspace, digest
@@ -244,7 +244,7 @@ def train(ws: Workspace, image: StageRef, clips: list[StageRef], registration: S
     """Distortion-aware training from the registered points; store the canonical Gaussians (means [N, 3], quats
     [N, 4] wxyz, log_scales [N, 3], opacity_logits [N], sh [N, 16, 3]) and the training log. A killed run resumes
     from `<workspace>/checkpoints/<key>.pt`."""
-    from lift_core.evaluation.metrics import LPIPS
+    from lift_core.splatting.losses import LPIPS
 
     key = TRAIN.key(locals())
     logger = get_run_logger()

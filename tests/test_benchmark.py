@@ -16,7 +16,7 @@ import pyarrow.parquet as pq
 import pytest
 
 from lift_core.config import RenderSettings, SceneSettings, TrajectorySettings
-from lift_core.synthetic import write_scene_folder
+from lift_core.evaluation.datasets import write_scene_folder
 
 pytestmark = pytest.mark.slow
 REPO = Path(__file__).resolve().parent.parent

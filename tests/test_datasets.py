@@ -8,8 +8,14 @@ import pytest
 
 from lift_core.cameras import c2w_to_llff, c2w_to_nerfstudio, intrinsics, project_points
 from lift_core.config import DirectionSettings, RenderSettings, SceneSettings, TrajectorySettings
-from lift_core.evaluation.datasets import DatasetError, Distortion, read_scene, scene_folders, undistort
-from lift_core.synthetic import write_scene_folder
+from lift_core.evaluation.datasets import (
+    DatasetError,
+    Distortion,
+    read_scene,
+    scene_folders,
+    undistort,
+    write_scene_folder,
+)
 from lift_core.trajectory import direction_motion
 
 

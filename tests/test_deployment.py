@@ -19,7 +19,7 @@ import pytest
 import yaml
 
 from lift_core.config import RenderSettings, SceneSettings, TrajectorySettings
-from lift_core.synthetic import write_scene_folder
+from lift_core.evaluation.datasets import write_scene_folder
 
 pytestmark = pytest.mark.slow
 REPO = Path(__file__).resolve().parent.parent

@@ -7,9 +7,10 @@ import torch
 from lift_core.cameras import axis_angle_to_rotmat, make_c2w, pixel_rays, project_points
 from lift_core.config import EvaluationSettings, RenderSettings, SceneSettings, TrajectorySettings
 from lift_core.evaluation import protocol as P
-from lift_core.evaluation.datasets import DatasetError, read_scene
+from lift_core.evaluation.datasets import DatasetError, read_scene, write_scene_folder
 from lift_core.splatting.gaussians import Gaussians, from_points
-from lift_core.synthetic import default_intrinsics, make_scene, render, write_scene_folder
+from lift_core.splatting.render import render_pose
+from lift_core.synthetic import default_intrinsics, make_scene, render
 
 W, H = 64, 48
 
@@ -71,7 +72,7 @@ def test_scale_from_depth_and_from_points(gaussians_and_K):
     g, K = gaussians_and_K
     bg = torch.zeros(3)
     with torch.no_grad():
-        depth = P.render(g, torch.eye(4), K, W, H, bg).depth.numpy()
+        depth = render_pose(g, torch.eye(4), K, W, H, bg).depth.numpy()
     c2w_in = make_c2w(axis_angle_to_rotmat([0, 1, 0], 0.3), [1.0, 2.0, -1.0])
     inp = P.EvalView("in", np.zeros((H, W, 3), np.uint8), c2w_in, K, 2.5 * depth)
     settings = EvaluationSettings()
@@ -91,7 +92,7 @@ def test_pose_refinement_moves_a_perturbed_pose_towards_the_truth(gaussians_and_
     bg = torch.zeros(3)
     true = make_c2w(axis_angle_to_rotmat([0, 1, 0], 0.05), [0.1, 0.0, 0.0])
     with torch.no_grad():
-        rgb = P.render(g, torch.from_numpy(np.linalg.inv(true)).float(), K, W, H, bg).rgb.clamp(0, 1)
+        rgb = render_pose(g, torch.from_numpy(np.linalg.inv(true)).float(), K, W, H, bg).rgb.clamp(0, 1)
     view = P.EvalView("gt", (rgb.numpy() * 255).round().astype(np.uint8), true, K)
     start = true @ make_c2w(axis_angle_to_rotmat([1, 0.3, 0], 0.03), [0.13, 0.03, 0.02])
     best, log = P.refine_pose(g, torch.from_numpy(view.image).float() / 255.0, K, start,
@@ -114,14 +115,14 @@ def test_pose_refinement_moves_a_perturbed_pose_towards_the_truth(gaussians_and_
 
 def test_benchmark_scores_after_refinement_and_keeps_the_true_pose_scores_as_before(gaussians_and_K):
     from lift_core.evaluation.splat_benchmark import score_views
-    from lift_core.splatting.trainer import TrainView
+    from lift_core.splatting.render import View
 
     g, K = gaussians_and_K
     bg = torch.zeros(3)
     off = make_c2w(axis_angle_to_rotmat([0, 1, 0], 0.02), [0.08, 0.02, 0.0])
     with torch.no_grad():                          # the image is of a pose the view's recorded camera misses
-        rgb = P.render(g, torch.from_numpy(np.linalg.inv(off)).float(), K, W, H, bg).rgb.clamp(0, 1)
-    view = TrainView(rgb, torch.eye(4), torch.from_numpy(K).float(), depth=torch.ones(H, W))
+        rgb = render_pose(g, torch.from_numpy(np.linalg.inv(off)).float(), K, W, H, bg).rgb.clamp(0, 1)
+    view = View(rgb, torch.eye(4), torch.from_numpy(K).float(), depth=torch.ones(H, W))
     everywhere = [torch.ones(H, W, dtype=torch.bool)]
     plain = score_views(g, [view], bg, everywhere)
     refined = score_views(g, [view], bg, everywhere, EvaluationSettings(refine_iterations=60))

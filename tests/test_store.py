@@ -5,7 +5,8 @@ import threading
 import numpy as np
 import pytest
 
-from lift_core.store import IncompleteError, Store, content_digest
+from lift_core.images import content_digest
+from lift_core.store import IncompleteError, Store
 
 
 def test_frames_round_trip_chunked_per_frame_with_attributes(tmp_path):

@@ -7,9 +7,10 @@ import pytest
 import torch
 
 from lift_core.config import RenderSettings, SceneSettings, TrainingSettings
-from lift_core.evaluation.metrics import psnr
 from lift_core.splatting.gaussians import from_points
-from lift_core.splatting.trainer import Trainer, TrainView, render_view, training_device
+from lift_core.splatting.losses import psnr
+from lift_core.splatting.render import View, render_view
+from lift_core.splatting.trainer import Trainer, training_device
 from lift_core.synthetic import default_intrinsics, make_scene, render
 
 RS = RenderSettings(width=32, height=32, supersample=1)
@@ -22,7 +23,7 @@ def tiny_problem():
     rays = np.stack(np.meshgrid(np.arange(32) + 0.5, np.arange(32) + 0.5), -1).reshape(-1, 2)
     pts = np.concatenate([(rays - 16) / K[0, 0], np.ones((1024, 1))], 1) * view.depth.reshape(-1, 1)
     gaussians = from_points(pts[::4], np.full((256, 3), 128, np.uint8))
-    train_view = TrainView(torch.from_numpy(view.rgb).float() / 255, torch.eye(4), torch.from_numpy(K).float(),
+    train_view = View(torch.from_numpy(view.rgb).float() / 255, torch.eye(4), torch.from_numpy(K).float(),
                            depth=torch.from_numpy(view.depth), is_input=True)
     return gaussians, train_view
 
@@ -106,7 +107,7 @@ def test_field_rates_decay_from_their_initial_values_to_the_final_fraction_over_
 
 def test_views_are_drawn_in_epochs_each_view_once_and_the_input_view_its_weight():
     gaussians, view = tiny_problem()
-    others = [TrainView(view.image, view.c2w, view.K, torch.tensor([0.1 * k, 0.0])) for k in (1, 2, 3)]
+    others = [View(view.image, view.c2w, view.K, torch.tensor([0.1 * k, 0.0])) for k in (1, 2, 3)]
     trainer = Trainer(gaussians, [view, *others], SETTINGS.model_copy(update={"input_view_weight": 3.0}), 4.0)
     for _ in range(4):                              # four epochs of 3 + 3 draws, whatever the order
         drawn = [trainer._next_views()[0] for _ in range(6)]
@@ -122,7 +123,7 @@ def test_a_batch_of_views_averages_their_losses_and_counts_each_view_for_densifi
     gaussians, view = tiny_problem()
     shifted = torch.eye(4)
     shifted[0, 3] = 0.05
-    second = TrainView(view.image.flip(1), shifted, view.K, depth=view.depth)
+    second = View(view.image.flip(1), shifted, view.K, depth=view.depth)
     settings = SETTINGS.model_copy(update={"batch_views": 2, "use_distortion_field": False, "input_view_weight": 1.0})
     batch = Trainer(gaussians, [view, second], settings, 4.0)
     single = Trainer(tiny_problem()[0], [view, second], settings, 4.0)     # the same state, to take views one by one
@@ -142,8 +143,8 @@ def test_a_batch_of_views_averages_their_losses_and_counts_each_view_for_densifi
 
 def test_one_axis_stamp_ablation_orders_the_views_along_t_i_and_trains():
     gaussians, view = tiny_problem()
-    views = [view, TrainView(view.image, view.c2w, view.K, torch.tensor([0.5, 0.5])),
-             TrainView(view.image, view.c2w, view.K, torch.tensor([-0.5, 0.2]))]
+    views = [view, View(view.image, view.c2w, view.K, torch.tensor([0.5, 0.5])),
+             View(view.image, view.c2w, view.K, torch.tensor([-0.5, 0.2]))]
     trainer = Trainer(gaussians, views, SETTINGS.model_copy(update={"one_axis_stamp": True}), scene_extent=4.0)
     assert [stamp.tolist() for stamp in trainer.stamps] == [[-1.0, 0.0], [0.0, 0.0], [1.0, 0.0]]
     trainer.train()
@@ -166,7 +167,7 @@ def test_a_killed_run_resumes_from_its_checkpoint(tmp_path):
 
 def test_nan_loss_is_skipped_not_applied():
     gaussians, view = tiny_problem()
-    broken = TrainView(view.image * float("nan"), view.c2w, view.K)
+    broken = View(view.image * float("nan"), view.c2w, view.K)
     trainer = Trainer(gaussians, [broken], SETTINGS.model_copy(update={"vanilla_iterations": 3,
                                                                        "distortion_iterations": 0}), 4.0)
     before = trainer.g.means.detach().clone()
@@ -207,7 +208,7 @@ def test_true_offsets_move_each_gaussian_to_where_the_corrupted_frame_shows_it()
     K = torch.tensor([[50.0, 0, 20.0], [0, 50.0, 15.0], [0, 0, 1]])
     c2w = torch.eye(4)
     c2w[:3, 3] = torch.tensor([0.3, -0.2, 0.1])
-    view = TrainView(torch.zeros(H, W, 3), c2w, K, stamp=torch.tensor([0.5, 0.0]))
+    view = View(torch.zeros(H, W, 3), c2w, K, stamp=torch.tensor([0.5, 0.0]))
     d = np.zeros((H, W, 2), np.float32)
     d[..., 0], d[..., 1] = 2.0, -1.0              # the corrupted frame shows, at x, the clean frame at x + (2, -1)
     means = torch.tensor([[0.5, 0.0, 3.0], [0.0, -0.5, 4.0], [0.2, 0.1, 2.5]])
@@ -267,8 +268,8 @@ def test_input_seen_masks_keep_the_pixels_whose_surface_the_input_view_sees_unoc
     aside[0, 3] = 1.0                             # one unit right: a test pixel u shows the input's u + 5
     test_depth = plane.clone()
     test_depth[0] = 0.0                           # unknown depth: not seen
-    view = TrainView(torch.zeros(16, 16, 3), aside, K, depth=test_depth)
-    input_view = TrainView(torch.zeros(16, 16, 3), torch.eye(4), K, depth=occluded, is_input=True)
+    view = View(torch.zeros(16, 16, 3), aside, K, depth=test_depth)
+    input_view = View(torch.zeros(16, 16, 3), torch.eye(4), K, depth=occluded, is_input=True)
     [mask] = input_seen_masks([view], input_view)
     expected = torch.zeros(16, 16, dtype=torch.bool)
     expected[1:, :11] = True                      # u + 5 inside the input frame
@@ -302,7 +303,7 @@ def test_the_distortion_stage_loss_is_each_view_offset_at_its_stamp_plus_regular
     gaussians, view = tiny_problem()
     shifted = torch.eye(4)
     shifted[0, 3] = 0.05
-    second = TrainView(view.image.flip(1), shifted, view.K, stamp=torch.tensor([0.6, -0.3]), depth=view.depth)
+    second = View(view.image.flip(1), shifted, view.K, stamp=torch.tensor([0.6, -0.3]), depth=view.depth)
     settings = SETTINGS.model_copy(update={"batch_views": 2, "input_view_weight": 1.0, "w_distort": 0.5,
                                            "w_tv": 0.1})
     trainer = Trainer(gaussians, [view, second], settings, 4.0)

@@ -7,8 +7,6 @@ from typing import Literal, Protocol
 
 import numpy as np
 
-from lift_core.config import DepthSettings
-
 
 class DepthError(ValueError):
     """A depth backend cannot run: missing checkpoint, a model that is not a depth model, a wrong image."""
@@ -39,21 +37,3 @@ def check_image(image) -> np.ndarray:
     if image.ndim != 3 or image.shape[2] != 3 or image.dtype != np.uint8:
         raise DepthError(f"depth estimation takes an [H, W, 3] uint8 RGB image, got {image.shape} {image.dtype}")
     return image
-
-
-def make_depth_estimator(settings: DepthSettings) -> DepthEstimator:
-    """Return the backend named by `settings.backend` (the oracle is built by tests with its true depth)."""
-    if settings.backend == "prior":
-        from lift_core.depth.prior import PriorDepth
-
-        return PriorDepth()
-    if settings.backend == "onnx":
-        from lift_core.depth.depth_anything import DepthAnythingOnnx
-
-        return DepthAnythingOnnx(settings.checkpoint, settings.input_size, settings.metric_max_depth)
-    if settings.backend == "transformers":
-        from lift_core.depth.depth_anything import DepthAnythingTransformers
-
-        return DepthAnythingTransformers(settings.checkpoint, settings.input_size, settings.device,
-                                         settings.metric_max_depth)
-    raise DepthError(f"depth.backend {settings.backend!r} is built from ground truth, not from settings")

@@ -29,7 +29,10 @@ import cv2
 import numpy as np
 
 from lift_core.cameras import intrinsics, llff_to_c2w, nerfstudio_to_c2w, scale_intrinsics
-from lift_core.evaluation.colmap import ColmapError, read_colmap, read_colmap_points
+from lift_core.config import RenderSettings, SceneSettings, TrajectorySettings
+from lift_core.evaluation.colmap import ColmapError, read_colmap, read_colmap_points, write_colmap_text
+from lift_core.synthetic import default_intrinsics, make_scene, render
+from lift_core.trajectory import plan_trajectory
 
 DATASET_KINDS = ("llff", "dl3dv", "tnt", "colmap", "synthetic")
 IMAGE_SUFFIXES = {".png", ".jpg", ".jpeg"}
@@ -337,3 +340,29 @@ def read_dl3dv_scene(folder: Path, min_width: int | None = None) -> DatasetScene
             distortion.append(Distortion())
     return DatasetScene("dl3dv", folder.name, folder, paths, np.stack(c2w), np.stack(K),
                         np.array(sizes), distortion, [path], points=_sparse_points(folder))
+
+
+def write_scene_folder(out: str | Path, scene_settings: SceneSettings, trajectory: TrajectorySettings,
+                       settings: RenderSettings) -> dict:
+    """Render scene `scene_settings` at every view of the trajectory's plan into `out` as a scene folder: images/NNNN.png,
+    depth/NNNN.npy (z-depth float32, 0 = invalid), sparse/0 (COLMAP text cameras) and scene.json; return scene.json's
+    contents. This is the `synthetic` dataset kind of the evaluation."""
+    out = Path(out)
+    scene = make_scene(scene_settings)
+    plan = plan_trajectory(trajectory)
+    K = default_intrinsics(settings)
+    (out / "images").mkdir(parents=True, exist_ok=True)
+    (out / "depth").mkdir(exist_ok=True)
+    names = []
+    for v in range(plan.num_views):
+        view = render(scene, plan.c2w[v], K, settings)
+        name = f"{v:04d}.png"
+        cv2.imwrite(str(out / "images" / name), cv2.cvtColor(view.rgb, cv2.COLOR_RGB2BGR))
+        np.save(out / "depth" / f"{v:04d}.npy", view.depth)
+        names.append(name)
+    write_colmap_text(out / "sparse" / "0", names, plan.c2w, K, settings.width, settings.height)
+    meta = {"scene": scene_settings.seed, "views": plan.num_views, "size": [settings.width, settings.height],
+            "plan": plan.summary(), "depth": "z-depth float32 .npy, 0 = invalid", "stamps": plan.stamps.tolist(),
+            "clip_of_view": list(plan.clip_of_view)}
+    (out / "scene.json").write_text(json.dumps(meta, indent=1))
+    return meta

@@ -26,10 +26,11 @@ import torch
 from lift_core.cameras import c2w_to_w2c, in_image, project_points, rotation_angle_deg, scale_intrinsics
 from lift_core.config import EvaluationSettings
 from lift_core.evaluation.datasets import DatasetError, DatasetScene
-from lift_core.evaluation.metrics import LPIPS, image_scores, lpips_models
+from lift_core.evaluation.metrics import image_scores, lpips_models
 from lift_core.images import fit_crop, fit_to_size
 from lift_core.splatting.gaussians import Gaussians
-from lift_core.splatting.trainer import render_pose
+from lift_core.splatting.losses import LPIPS
+from lift_core.splatting.render import render_pose
 
 MIN_SCALE_SAMPLES = 20
 
@@ -89,17 +90,6 @@ def fov_x_deg(K: np.ndarray, width: int) -> float:
     return math.degrees(2.0 * math.atan(width / (2.0 * float(K[0, 0]))))
 
 
-# --- rendering with a pose as a tensor ------------------------------------------------------------------------------
-
-def render(g: Gaussians, w2c: torch.Tensor, K: np.ndarray, width: int, height: int, background: torch.Tensor,
-           centre: torch.Tensor | None = None):
-    """Render canonical Gaussians with world-to-camera `w2c` [4, 4] (may require grad) and K [3, 3] (numpy);
-    view-dependent colour from camera centre `centre` (default: the centre of w2c, detached)."""
-    if centre is None:
-        centre = -w2c[:3, :3].detach().T @ w2c[:3, 3].detach()
-    return render_pose(g, w2c, torch.from_numpy(np.asarray(K)).float(), width, height, background, centre)
-
-
 def _tensor(a: np.ndarray) -> torch.Tensor:
     return torch.from_numpy(np.asarray(a, np.float64)).float()
 
@@ -112,7 +102,7 @@ def estimate_scale(g: Gaussians, K_rec: np.ndarray, views: list[EvalView], point
     inp = views[0]
     H, W = inp.image.shape[:2]
     with torch.no_grad():
-        out = render(g, torch.eye(4), K_rec, W, H, background)
+        out = render_pose(g, torch.eye(4), K_rec, W, H, background)
     rendered = np.where(out.alpha.numpy() > 0.5, out.depth.numpy(), 0.0)
     order = ["depth", "points", "triangulation"] if settings.scale_source == "auto" else [settings.scale_source]
     for source in order:
@@ -219,7 +209,7 @@ def refine_pose(g: Gaussians, target: torch.Tensor, K: np.ndarray, c2w_rec: np.n
     T = settings.refine_iterations
     for step in range(T + 1):
         w2c = pose()
-        loss = (render(g, w2c, K, W, H, background, centre).rgb.clamp(0, 1) - target).abs().mean()
+        loss = (render_pose(g, w2c, K, W, H, background, centre).rgb.clamp(0, 1) - target).abs().mean()
         value = float(loss.detach())
         if start is None:
             start = value
@@ -243,7 +233,7 @@ def score_view(g: Gaussians, view: EvalView, c2w_rec: np.ndarray, background: to
     H, W = view.image.shape[:2]
     target = torch.from_numpy(view.image).float() / 255.0
     with torch.no_grad():
-        rgb = render(g, _tensor(c2w_to_w2c(c2w_rec)), view.K, W, H, background).rgb.clamp(0, 1)
+        rgb = render_pose(g, _tensor(c2w_to_w2c(c2w_rec)), view.K, W, H, background).rgb.clamp(0, 1)
     return image_scores(rgb, target, lpips)
 
 

@@ -34,12 +34,13 @@ from lift_core.config import (
     TrainingSettings,
     TrajectorySettings,
 )
-from lift_core.evaluation.metrics import image_scores, lpips_models
+from lift_core.evaluation.metrics import image_scores, lpips_models, masked_psnr
 from lift_core.evaluation.protocol import median_depth, refine_pose
 from lift_core.evaluation.registration import GroundTruthScene
 from lift_core.matching.flow import FlowMatcher
 from lift_core.splatting.gaussians import from_points
-from lift_core.splatting.trainer import Trainer, TrainView, render_view, scene_extent
+from lift_core.splatting.render import View, render_view
+from lift_core.splatting.trainer import Trainer, scene_extent
 
 
 def triangulated_points(scene: GroundTruthScene, views: list[int], pointmap_size: int = 96):
@@ -58,12 +59,12 @@ def triangulated_points(scene: GroundTruthScene, views: list[int], pointmap_size
                              0.3, 0.005 * float(np.median(valid)))
 
 
-def to_view(scene: GroundTruthScene, v: int) -> TrainView:
-    return TrainView(torch.from_numpy(scene.images[v]).float() / 255.0, torch.from_numpy(scene.c2w[v]).float(),
+def to_view(scene: GroundTruthScene, v: int) -> View:
+    return View(torch.from_numpy(scene.images[v]).float() / 255.0, torch.from_numpy(scene.c2w[v]).float(),
                      torch.from_numpy(scene.K).float())
 
 
-def score_views(gaussians, views: list[TrainView], background: torch.Tensor,
+def score_views(gaussians, views: list[View], background: torch.Tensor,
                 seen: list[torch.Tensor] | None = None, refine: EvaluationSettings | None = None) -> dict:
     """PSNR, SSIM and LPIPS (AlexNet; None when its weights are not installed) of the Gaussians on `views`, means over
     the views (no distortion offsets). With `seen` (one [H, W] mask a view, `input_seen_masks`), also
@@ -92,17 +93,7 @@ def score_views(gaussians, views: list[TrainView], background: torch.Tensor,
     return row
 
 
-def masked_psnr(preds: list[torch.Tensor], targets: list[torch.Tensor], masks: list[torch.Tensor]) -> float | None:
-    """PSNR (images in [0, 1]) of the squared error pooled over the pixels of masks [H, W] in all the images (inf
-    without error, as `metrics.psnr`); None when no pixel is masked."""
-    total = sum(float(((p - t) ** 2).mean(-1)[m].sum()) for p, t, m in zip(preds, targets, masks, strict=True))
-    count = sum(int(m.sum()) for m in masks)
-    if count == 0:
-        return None
-    return float("inf") if total == 0 else float(10 * np.log10(count / total))
-
-
-def input_seen_masks(views: list[TrainView], input_view: TrainView, tolerance: float = 0.03) -> list[torch.Tensor]:
+def input_seen_masks(views: list[View], input_view: View, tolerance: float = 0.03) -> list[torch.Tensor]:
     """The pixels [H, W] of each view whose surface the input view sees: the view's depth unprojected lands inside
     the input frame, in front of it, within `tolerance` (relative) of the input view's depth there (not hidden
     behind something nearer). What one image can tell about a scene; the rest only generated frames show. Needs the
@@ -228,7 +219,7 @@ class TrueOffsets(ExactOffsets):
     Frames are looked up by their stamp: frames sharing one (a plan's corner reached along two chains) must share the
     pose and the displacement."""
 
-    def __init__(self, views: list[TrainView], displacements: list[np.ndarray]):
+    def __init__(self, views: list[View], displacements: list[np.ndarray]):
         super().__init__()
         self.frames = {}
         for view, d in zip(views, displacements, strict=True):
@@ -255,9 +246,9 @@ class TrueOffsets(ExactOffsets):
 
 @dataclass
 class AblationScene:
-    clean: list[TrainView]          # training poses, undistorted
-    distorted: list[TrainView]      # the same poses, corrupted as an LVDM would
-    test: list[TrainView]           # held-out poses, undistorted
+    clean: list[View]          # training poses, undistorted
+    distorted: list[View]      # the same poses, corrupted as an LVDM would
+    test: list[View]           # held-out poses, undistorted
     points: np.ndarray
     colours: np.ndarray
     extent: float
@@ -288,7 +279,7 @@ def ablation_scene(seed: int, trajectory: TrajectorySettings, size: int, distort
         true_depth = torch.from_numpy(view.depth).float()
 
         def as_view(rgb, c2w=c2w, stamp=stamp, true_depth=true_depth, is_input=v == 0):
-            return TrainView(torch.from_numpy(rgb).float() / 255.0, c2w, Kt, stamp, true_depth, is_input)
+            return View(torch.from_numpy(rgb).float() / 255.0, c2w, Kt, stamp, true_depth, is_input)
 
         if held_out:
             test.append(as_view(view.rgb))
@@ -351,7 +342,7 @@ def gaussian_scene(scene: AblationScene, settings: TrainingSettings, distortion:
                                    view.K.double().numpy())
     background = torch.tensor(settings.background)
 
-    def rendered(v: TrainView, offsets: dict | None = None, depth: torch.Tensor | None = None) -> TrainView:
+    def rendered(v: View, offsets: dict | None = None, depth: torch.Tensor | None = None) -> View:
         out = render_view(truth, v, background, offsets)
         own = torch.where(out.alpha > 0.5, out.depth, torch.zeros_like(out.depth))
         return replace(v, image=out.rgb.clamp(0, 1), depth=own if depth is None else depth)

@@ -16,7 +16,7 @@ import re
 
 import numpy as np
 
-PAIR_GRAPH_PATTERN = r"^(chain|star|complete|window-[1-9][0-9]*)$"
+from lift_core.config import PAIR_GRAPH_PATTERN
 
 
 def chain_predecessor(num_views: int) -> np.ndarray:

@@ -12,53 +12,18 @@ from __future__ import annotations
 import dataclasses
 import time
 from collections.abc import Callable
-from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
 import torch
 
 from lift_core.config import TrainingSettings
-from lift_core.evaluation.metrics import psnr, ssim
 from lift_core.splatting.densify import DensifyStats, densify_and_prune, remap_adam_state, reset_opacity
 from lift_core.splatting.distortion import DistortionField, field_box, l_distort
-from lift_core.splatting.gaussians import PARAMS, Gaussians, sh_to_rgb
-from lift_core.splatting.rasterize import RenderOutput, rasterize
-
-
-@dataclass
-class TrainView:
-    """One training or evaluation view: image [H, W, 3] float in [0, 1], c2w [4, 4], K [3, 3], stamp [2], optional
-    calibrated z-depth [H, W] (0 = unknown)."""
-
-    image: torch.Tensor
-    c2w: torch.Tensor
-    K: torch.Tensor
-    stamp: torch.Tensor = field(default_factory=lambda: torch.zeros(2))
-    depth: torch.Tensor | None = None
-    is_input: bool = False
-
-
-def render_pose(g: Gaussians, w2c: torch.Tensor, K: torch.Tensor, width: int, height: int,
-                background: torch.Tensor, centre: torch.Tensor, offsets: dict | None = None, backend: str = "torch"):
-    """Render Gaussians (optionally offset by the distortion field) with world-to-camera `w2c` [4, 4] (it may require
-    grad: the test-pose refinement optimises it); view-dependent colour as seen from camera centre `centre`;
-    `backend`: the rasterizer's ("torch" on the CPU, "gsplat" on CUDA)."""
-    means, quats, log_scales = g.means, g.quats, g.log_scales
-    if offsets is not None:
-        means = means + offsets["position"]
-        quats = quats + offsets["rotation"]
-        log_scales = log_scales + offsets["log_scale"]
-    colors = sh_to_rgb(g.sh, means - centre, g.sh_degree)
-    return rasterize(means, quats, torch.exp(log_scales), torch.sigmoid(g.opacity_logits), colors, w2c, K, width,
-                     height, background, backend=backend)
-
-
-def render_view(g: Gaussians, view: TrainView, background: torch.Tensor, offsets: dict | None = None,
-                backend: str = "torch"):
-    """Render Gaussians (optionally offset by the distortion field) into a view; returns the rasterizer output."""
-    H, W = view.image.shape[:2]
-    return render_pose(g, torch.linalg.inv(view.c2w), view.K, W, H, background, view.c2w[:3, 3], offsets, backend)
+from lift_core.splatting.gaussians import PARAMS, Gaussians
+from lift_core.splatting.losses import psnr, ssim
+from lift_core.splatting.rasterize import RenderOutput
+from lift_core.splatting.render import View, render_view
 
 
 def training_device(setting: str) -> tuple[torch.device, str]:
@@ -84,10 +49,10 @@ def training_device(setting: str) -> tuple[torch.device, str]:
     return torch.device("cuda"), "gsplat"
 
 
-def view_on(view: TrainView, device: torch.device) -> TrainView:
+def view_on(view: View, device: torch.device) -> View:
     """The view with its tensors on `device`."""
     moved = {f.name: getattr(view, f.name) for f in dataclasses.fields(view)}
-    return TrainView(**{k: v.to(device) if torch.is_tensor(v) else v for k, v in moved.items()})
+    return View(**{k: v.to(device) if torch.is_tensor(v) else v for k, v in moved.items()})
 
 
 def scene_extent(centres: np.ndarray, floor: float = 0.0) -> float:
@@ -126,8 +91,8 @@ class Trainer:
     module with the same call and `regularisers()` (the ablation benchmark's true offsets). Training runs on
     `settings.device` (`training_device`); the Gaussians returned are on the CPU."""
 
-    def __init__(self, gaussians: Gaussians, views: list[TrainView], settings: TrainingSettings, scene_extent: float,
-                 checkpoint: str | Path | None = None, eval_views: list[TrainView] | None = None,
+    def __init__(self, gaussians: Gaussians, views: list[View], settings: TrainingSettings, scene_extent: float,
+                 checkpoint: str | Path | None = None, eval_views: list[View] | None = None,
                  lpips: Callable | None = None, progress: Callable[[int, int, dict], None] | None = None,
                  field: torch.nn.Module | None = None):
         if not views:

@@ -227,7 +227,8 @@ def step_training(args) -> dict:
     from lift_core.alignment import merge_point_cloud
     from lift_core.evaluation.registration import synthetic_source
     from lift_core.splatting.gaussians import from_points
-    from lift_core.splatting.trainer import Trainer, TrainView, scene_extent
+    from lift_core.splatting.render import View
+    from lift_core.splatting.trainer import Trainer, scene_extent
 
     settings = load_config("paper").training.model_copy(update={"device": args.device})
     if args.tiny:
@@ -237,8 +238,8 @@ def step_training(args) -> dict:
     scene = synthetic_source(0, trajectory, 32 if args.tiny else 384)
     held_out = set(range(5, plan.num_views, 10))
 
-    def view(v: int) -> TrainView:
-        return TrainView(torch.from_numpy(scene.images[v]).float() / 255, torch.from_numpy(scene.c2w[v]).float(),
+    def view(v: int) -> View:
+        return View(torch.from_numpy(scene.images[v]).float() / 255, torch.from_numpy(scene.c2w[v]).float(),
                          torch.from_numpy(scene.K).float(), torch.from_numpy(plan.stamps[v]).float(),
                          torch.from_numpy(scene.depth[v]).float(), v == 0)
 
