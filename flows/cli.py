@@ -212,7 +212,8 @@ def cmd_bench_raster(args) -> int:
 
 
 def cmd_bench_splat(args) -> int:
-    from lift_core.config import DistortionSettings, EvaluationSettings, TrainingSettings
+    from lift_core.config import DistortionSettings, EvaluationSettings
+    from lift_core.evaluation import ablation as A
     from lift_core.evaluation import splat_benchmark as SB
 
     if (args.colmap is None) == (args.synthetic is None):
@@ -238,31 +239,26 @@ def cmd_bench_splat(args) -> int:
         test = [names.index(t) for t in args.test.split(",") if t in names]
         if len(test) != len(args.test.split(",")):
             raise UsageError(f"--test {args.test}: names not among the scene's images ({', '.join(names)})")
-        iterations = args.iterations or 100000
-        settings = TrainingSettings(vanilla_iterations=iterations, distortion_iterations=0, device=args.device,
-                                    use_distortion_field=False, eval_every=100, sh_degree=0,
-                                    checkpoint_every=10**9,
-                                    densification={"start": 200, "stop": iterations, "every": 100,
-                                                   "reset_opacity_every": 10**9})
+        settings = SB.benchmark_settings(args.iterations or 100_000, args.device)
         _emit(SB.splat_benchmark(scene, test, settings, args.seconds), args.json)
         return 0
-    variants = list(SB.ABLATION_VARIANTS) if args.ablation else [args.variant]
-    allowed = {**SB.ABLATION_VARIANTS, **SB.DIAGNOSTIC_VARIANTS}
+    variants = list(A.ABLATION_VARIANTS) if args.ablation else [args.variant]
+    allowed = {**A.ABLATION_VARIANTS, **A.DIAGNOSTIC_VARIANTS}
     if any(v not in allowed for v in variants):
         raise UsageError(f"--variant {args.variant}: allowed: {', '.join(allowed)}")
     trajectory = validate_settings(TrajectorySettings, args.plan, f"--plan {args.plan}")
     distortion = validate_settings(DistortionSettings, {"displacement_px": args.distortion, "coherence": args.coherence},
                                    "--distortion/--coherence")
     refine = validate_settings(EvaluationSettings, {"refine_iterations": args.refine_poses}, "--refine-poses")
-    scene = SB.ablation_scene(args.synthetic, trajectory, args.size or 96, distortion)
+    scene = A.ablation_scene(args.synthetic, trajectory, args.size or 96, distortion)
     try:
-        settings = SB.ablation_settings(args.iterations or 1200, len(scene.clean), args.w_distort,
+        settings = A.ablation_settings(args.iterations or 1200, len(scene.clean), args.w_distort,
                                         args.vanilla_iterations, args.device)
     except ValueError as exc:
         raise UsageError(f"--iterations/--vanilla-iterations: {exc}") from exc
 
     if args.gaussian_scene:
-        scene = SB.gaussian_scene(scene, settings, distortion)
+        scene = A.gaussian_scene(scene, settings, distortion)
 
     def log_row(row):
         row["distortion_px"] = args.distortion
@@ -270,7 +266,7 @@ def cmd_bench_splat(args) -> int:
         row["refine_poses"] = args.refine_poses
         print(json.dumps(row), file=sys.stderr, flush=True)
 
-    rows = SB.synthetic_ablation(scene, settings, variants, on_row=log_row, refine=refine)
+    rows = A.synthetic_ablation(scene, settings, variants, on_row=log_row, refine=refine)
     _emit({"rows": rows} if args.ablation else rows[0], args.json)
     return 0
 

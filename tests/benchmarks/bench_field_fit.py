@@ -24,7 +24,7 @@ import torch
 
 from lift_core.cameras import in_image, project_points
 from lift_core.config import DistortionSettings, TrajectorySettings
-from lift_core.evaluation.splat_benchmark import ablation_scene, ablation_settings
+from lift_core.evaluation.ablation import ablation_scene, ablation_settings
 from lift_core.splatting.distortion import DistortionField, field_box
 from lift_core.splatting.trainer import field_optimizer
 
