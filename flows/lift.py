@@ -1,4 +1,4 @@
-"""The `lift` flow: one image to canonical 3D Gaussians and the run folder's files (DESIGN.md sections 1 and 8).
+"""The `lift` flow: one image to canonical 3D Gaussians and the run folder's files (docs/workflow.md).
 
     plan -> clips, level by level (a level's clips in parallel) -> depth -> matching -> alignment -> calibration
     -> training -> video -> export -> report
@@ -97,7 +97,7 @@ def generate_clips(log: StageLog, ws: Workspace, image: StageRef, plan: Plan, co
     """Generate every clip, level by level; a clip's anchor is its parent clip (level 1: the input image)."""
     done: dict[str, StageRef] = {}
     for level in plan.levels_of_clips():
-        calls = [(ws, image, done[c.parent] if c.parent else image, c.id, config) for c in level]
+        calls = [(ws, image, done[c.parent] if c.parent else image, c.id, plan, config) for c in level]
         for clip, ref in zip(level, log.run_parallel("clip", generate_clip, calls)):
             done[clip.id] = ref
     return [done[c.id] for c in plan.clips]
@@ -116,13 +116,14 @@ def lift(image: str, options: LiftOptions = LiftOptions()) -> dict:
 
     inp = log.run("input", ingest_image, ws, str(Path(image).resolve()), digest, config.input)
     clips = generate_clips(log, ws, inp, plan, config)
-    mono = log.run("depth", estimate_depth, ws, inp, clips, config)
-    matches = log.run("matching", match_pairs, ws, inp, clips, config)
-    registration = log.run("alignment", align, ws, inp, matches, clips, config)
+    mono = log.run("depth", estimate_depth, ws, inp, clips, plan, config)
+    matches = log.run("matching", match_pairs, ws, inp, clips, plan, config)
+    registration = log.run("alignment", align, ws, inp, matches, clips, plan, config)
     calibrated = log.run("calibration", calibrate_depth, ws, inp, mono, registration, config)
-    gaussians = log.run("training", train, ws, inp, clips, registration, calibrated, config)
-    video = log.run("video", render_video, ws, inp, gaussians, registration, config)
-    files = log.run("export", export, ws, inp, clips, registration, calibrated, gaussians, video, config, str(out))
+    gaussians = log.run("training", train, ws, inp, clips, registration, calibrated, plan, config)
+    video = log.run("video", render_video, ws, inp, gaussians, registration, plan, config)
+    files = log.run("export", export, ws, inp, clips, registration, calibrated, gaussians, video, plan, config,
+                    str(out))
 
     training_log = read_gaussians(ws, gaussians)[1]["log"]
     refs = {"input": inp, "clips": clips, "mono": mono, "matches": matches, "registration": registration,

@@ -1,5 +1,5 @@
 """Registration from pair pointmaps: shared focal (Weiszfeld), weighted Procrustes with scale, chaining along a spanning
-tree, global alignment in torch, and the merged point cloud (DESIGN.md section 1, stage 2).
+tree, global alignment in torch, and the merged point cloud (docs/registration.md).
 
 Conventions: a pair's pointmaps live in its first view's camera frame at the pair's own scale; the world is view 0's
 camera frame (view 0 = identity) at the scale of view 0's first pair. Depth is z-depth at the pointmap resolution.

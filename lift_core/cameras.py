@@ -1,4 +1,4 @@
-"""Camera conventions and every conversion between them (the only place that converts; DESIGN.md section 4).
+"""Camera conventions and every conversion between them (the only place that converts; docs/conventions.md).
 
 Internal convention: OpenCV axes (x right, y down, z forward), poses as 4x4 camera-to-world float64 (`c2w`),
 intrinsics `K` in pixels for the resolution of the image they accompany, pixel centres at +0.5 (COLMAP's convention:

@@ -75,7 +75,7 @@ class DirectionSettings(Settings):
 
 
 class TrajectorySettings(Settings):
-    """The articulated trajectory: a tree of clips, one per direction per level (DESIGN.md section 1).
+    """The articulated trajectory: a tree of clips, one per direction per level (docs/architecture.md, Stages).
 
     In YAML either a preset name (`trajectory: official`) or a mapping, optionally starting from a preset
     (`trajectory: {preset: official, frames_per_clip: 8}`). Presets are listed in `TRAJECTORY_PRESETS`.

@@ -1,6 +1,7 @@
-"""Files a lift run hands to other tools: nerfstudio transforms.json, a coloured point-cloud PLY, depth previews, the
-novel-view video (its camera path and the mp4), beside the Gaussians' PLY/.splat (splatting.gaussians) and the COLMAP
-text model (evaluation.colmap)."""
+"""The files a lift run hands to other tools, written into its run folder (`write_run_folder`): the Gaussians as PLY and
+.splat, the novel-view video (its camera path and the mp4), every view with its registered camera as a COLMAP text
+model and a nerfstudio transforms.json, the coloured point cloud, depth previews, and last a manifest naming the
+export's key. `read_transforms_json` and `render_run` read a run folder back."""
 
 from __future__ import annotations
 
@@ -12,10 +13,19 @@ import numpy as np
 import torch
 import trimesh
 
-from lift_core.cameras import c2w_to_nerfstudio, interpolate_pose
-from lift_core.splatting.gaussians import Gaussians
+from lift_core.alignment import Registration
+from lift_core.cameras import c2w_to_nerfstudio, interpolate_pose, intrinsics, nerfstudio_to_c2w, scale_intrinsics
+from lift_core.config import LiftConfig
+from lift_core.evaluation.colmap import write_colmap_text
+from lift_core.splatting.gaussians import Gaussians, load_ply, save_ply, save_splat
 from lift_core.splatting.render import View, render_view
-from lift_core.trajectory import Plan
+from lift_core.trajectory import Plan, plan_trajectory
+
+
+def frame_intrinsics(registration: Registration, width: int, height: int) -> np.ndarray:
+    """The registration's shared K (for its pointmap grid) scaled to frames of width x height."""
+    h, w = registration.depth.shape[1:]
+    return scale_intrinsics(registration.K, (w, h), (width, height))
 
 
 def write_transforms_json(path: str | Path, names: list[str], c2w: np.ndarray, K: np.ndarray, width: int,
@@ -91,3 +101,58 @@ def write_mp4(path: str | Path, frames: np.ndarray, fps: int) -> None:
     for frame in frames:
         writer.write(cv2.cvtColor(frame, cv2.COLOR_RGB2BGR))
     writer.release()
+
+
+def read_transforms_json(path: str | Path) -> tuple[np.ndarray, np.ndarray, int, int]:
+    """Return (c2w [N, 4, 4] OpenCV, K [3, 3], width, height) of a transforms.json `write_transforms_json` wrote."""
+    cameras = json.loads(Path(path).read_text())
+    c2w = np.stack([nerfstudio_to_c2w(np.array(f["transform_matrix"])) for f in cameras["frames"]])
+    K = intrinsics(cameras["fl_x"], cameras["fl_y"], cameras["cx"], cameras["cy"])
+    return c2w, K, int(cameras["w"]), int(cameras["h"])
+
+
+def write_run_folder(root: str | Path, key: str, gaussians: Gaussians, video: np.ndarray, fps: int, views: np.ndarray,
+                     registration: Registration, depth: np.ndarray, depth_previews: int) -> list[str]:
+    """Write a lift's run folder (the module docstring's files) from its Gaussians, video frames [F, H, W, 3] uint8,
+    views [V, H, W, 3] uint8, registration and calibrated depth [V, H, W]; `manifest.json`, naming `key` and every
+    file, comes last, so a folder without it (or with another key) is incomplete. Return the files written."""
+    root = Path(root)
+    for sub in ("frames", "depth", "sparse/0"):
+        (root / sub).mkdir(parents=True, exist_ok=True)
+    (root / "manifest.json").unlink(missing_ok=True)
+    save_ply(gaussians, root / "gaussians.ply")
+    save_splat(gaussians, root / "gaussians.splat")
+    write_mp4(root / "video.mp4", video, fps)
+    names = [f"frames/{v:04d}.png" for v in range(len(views))]
+    for name, view in zip(names, views):
+        cv2.imwrite(str(root / name), cv2.cvtColor(view, cv2.COLOR_RGB2BGR))
+    H, W = views.shape[1:3]
+    K = frame_intrinsics(registration, W, H)
+    write_colmap_text(root / "sparse" / "0", [Path(n).name for n in names], registration.c2w, K, W, H)
+    write_transforms_json(root / "transforms.json", names, registration.c2w, K, W, H)
+    write_point_cloud(root / "points.ply", registration.points, registration.colours)
+    previews = []
+    if depth_previews > 0:
+        for v in np.unique(np.linspace(0, len(depth) - 1, depth_previews).round().astype(int)):
+            previews.append(f"depth/{v:04d}.png")
+            cv2.imwrite(str(root / previews[-1]), cv2.cvtColor(depth_preview(depth[v]), cv2.COLOR_RGB2BGR))
+    files = ["gaussians.ply", "gaussians.splat", "video.mp4", "transforms.json", "points.ply",
+             "sparse/0/cameras.txt", "sparse/0/images.txt", "sparse/0/points3D.txt", *names, *previews]
+    (root / "manifest.json").write_text(json.dumps({"key": key, "files": files}, indent=1))
+    return files
+
+
+def render_run(run: str | Path, config: LiftConfig, frames: int, width: int | None, sweep: float, fps: int,
+               out: str | Path, on_frame=None) -> dict:
+    """Render a run folder's Gaussians along its video loop (`frames` frames, `width` wide, default the run's) into the
+    mp4 `out`; return {"video", "frames", "size"}."""
+    run = Path(run)
+    gaussians = load_ply(run / "gaussians.ply", sh_degree=config.training.sh_degree)
+    c2w, K, W, H = read_transforms_json(run / "transforms.json")
+    width = width or W
+    height = round(width * H / W)
+    path = video_path(plan_trajectory(config.trajectory), c2w, frames, sweep)
+    video = render_path(gaussians, path, scale_intrinsics(K, (W, H), (width, height)), width, height,
+                        config.training.background, on_frame)
+    write_mp4(out, video, fps)
+    return {"video": str(out), "frames": frames, "size": [width, height]}

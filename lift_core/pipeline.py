@@ -2,7 +2,7 @@
 `tasks` package wraps each in a cached Prefect task, and a notebook can call them directly.
 
     generate_clip -> estimate_depths -> match_views -> register (lift_core.alignment) -> calibrate_views
-    -> train_gaussians -> render_path / exports (lift_core.export)
+    -> train_gaussians -> novel_view_video -> write_run_folder (lift_core.export)
 
 Every view is indexed as in the trajectory plan (view 0 = the input image, c2w = identity).
 """
@@ -16,7 +16,8 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 
-from lift_core.cameras import intrinsics_from_fov, scale_intrinsics
+from lift_core.alignment import Registration
+from lift_core.cameras import intrinsics_from_fov
 from lift_core.config import (
     DepthSettings,
     DistortionSettings,
@@ -28,11 +29,13 @@ from lift_core.config import (
     TrainingSettings,
 )
 from lift_core.depth import calibrate, make_depth_estimator
+from lift_core.export import frame_intrinsics, render_path, video_path
 from lift_core.generation import make_generator
 from lift_core.generation.base import FrameGenerator, generate_checked
 from lift_core.matching import make_matcher, pair_graph, run_matcher
 from lift_core.matching.base import PairPointmaps
 from lift_core.splatting.gaussians import Gaussians, from_points
+from lift_core.splatting.losses import LPIPS
 from lift_core.splatting.render import View
 from lift_core.splatting.trainer import Trainer, scene_extent, training_device
 from lift_core.trajectory import Clip, Plan
@@ -183,26 +186,53 @@ class TrainingData:
     extent: float
 
 
-def training_data(images: np.ndarray, c2w: np.ndarray, K_pointmap: np.ndarray, pointmap_size: tuple[int, int],
-                  depth: np.ndarray, plan: Plan, settings: TrainingSettings) -> TrainingData:
-    """Return the training views (images [V, H, W, 3] uint8 with registered c2w, K scaled to the frames, the plan's
+def training_data(images: np.ndarray, registration: Registration, depth: np.ndarray, plan: Plan,
+                  settings: TrainingSettings) -> TrainingData:
+    """Return the training views (images [V, H, W, 3] uint8 with the registered c2w, K scaled to the frames, the plan's
     stamps and calibrated depth [V, H, W]) and the held-out ones (every `holdout_every`-th generated view)."""
     H, W = images.shape[1:3]
-    K = torch.from_numpy(scale_intrinsics(K_pointmap, pointmap_size, (W, H))).float()
+    K = torch.from_numpy(frame_intrinsics(registration, W, H)).float()
+    c2w = registration.c2w
     views, held_out = [], []
     for v in range(len(images)):
         view = View(torch.from_numpy(images[v]).float() / 255.0, torch.from_numpy(c2w[v]).float(), K,
-                         torch.from_numpy(plan.stamps[v]).float(), torch.from_numpy(depth[v]).float(), v == 0)
+                    torch.from_numpy(plan.stamps[v]).float(), torch.from_numpy(depth[v]).float(), v == 0)
         hold = settings.holdout_every > 0 and v > 0 and v % settings.holdout_every == 0
         (held_out if hold else views).append(view)
     median_depth = float(np.median(depth[depth > 0])) if (depth > 0).any() else 1.0
     return TrainingData(views, held_out, scene_extent(c2w[:, :3, 3], 0.1 * median_depth))
 
 
-def train_gaussians(points: np.ndarray, colours: np.ndarray, data: TrainingData, settings: TrainingSettings,
-                    checkpoint=None, progress=None, lpips=None) -> tuple[Gaussians, dict]:
-    """Initialise Gaussians from the registered points and train them; return (canonical Gaussians, training log).
-    An existing `checkpoint` file is resumed from."""
-    trainer = Trainer(from_points(points, colours), data.views, settings, data.extent, checkpoint=checkpoint,
-                      eval_views=data.eval_views, lpips=lpips, progress=progress)
-    return trainer.train()
+def training_lpips(settings: TrainingSettings) -> tuple[LPIPS | None, str | None]:
+    """The LPIPS model the training loss needs (None when `w_lpips` is 0) and, when its weights are missing, the
+    warning to log: training then runs without the LPIPS term."""
+    if settings.w_lpips <= 0:
+        return None, None
+    if not LPIPS.available("alex"):
+        return None, "training.w_lpips > 0 but the LPIPS weights are not installed: training without LPIPS"
+    return LPIPS("alex"), None
+
+
+def train_gaussians(images: np.ndarray, registration: Registration, depth: np.ndarray, plan: Plan,
+                    settings: TrainingSettings, checkpoint=None, progress=None, lpips=None) -> tuple[Gaussians, dict]:
+    """Initialise Gaussians from the registered points and train them on the views (`training_data`); return
+    (canonical Gaussians, training log with "train_views" and "held_out_views"). An existing `checkpoint` file is
+    resumed from."""
+    data = training_data(images, registration, depth, plan, settings)
+    trainer = Trainer(from_points(registration.points, registration.colours), data.views, settings, data.extent,
+                      checkpoint=checkpoint, eval_views=data.eval_views, lpips=lpips, progress=progress)
+    gaussians, log = trainer.train()
+    return gaussians, {**log, "train_views": len(data.views), "held_out_views": len(data.eval_views)}
+
+
+# --- outputs -------------------------------------------------------------------------------------------------------
+
+def novel_view_video(gaussians: Gaussians, registration: Registration, plan: Plan, config: LiftConfig,
+                     on_frame=None) -> tuple[np.ndarray, np.ndarray]:
+    """Return (frames [F, H, W, 3] uint8, path [F, 4, 4] OpenCV c2w): the Gaussians rendered at the working resolution
+    along a loop through the views `output.video_sweep` along each first-level clip."""
+    W, H = config.input.width, config.input.height
+    path = video_path(plan, registration.c2w, config.output.video_frames, config.output.video_sweep)
+    frames = render_path(gaussians, path, frame_intrinsics(registration, W, H), W, H, config.training.background,
+                         on_frame)
+    return frames, path

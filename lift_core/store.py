@@ -1,4 +1,4 @@
-"""The Zarr layout of a workspace (DESIGN.md section 5): one Zarr v3 store, a group per input image keyed by the
+"""The Zarr layout of a workspace (docs/architecture.md, Storage): one Zarr v3 store, a group per input image keyed by the
 content digest of its bytes (and per dataset scene), arrays with their conventions in attributes.
 
     images/<digest>/                       attrs: source name, size, complete

@@ -1,4 +1,4 @@
-"""Ground-truth synthetic scenes: a textured room with boxes and spheres, ray cast analytically (DESIGN.md section 7).
+"""Ground-truth synthetic scenes: a textured room with boxes and spheres, ray cast analytically (docs/synthetic.md).
 
 The renderer intersects camera rays with analytic primitives in numpy; it shares no code with Gaussian splatting, so
 the splatting engine can be scored against it. Shading is view-independent (solid 3-D texture times Lambert lighting

@@ -1,6 +1,7 @@
 """One Prefect task per stage unit of a lift: ingest the image, generate one clip, estimate depth, match the pair
-graph, align, calibrate, train. Each reads its inputs from the Zarr store by reference, calls the plain function of
-lift_core.pipeline, writes its output group (marked complete last) and returns a `StageRef`.
+graph, align, calibrate, train. Each reads all its inputs from the Zarr store by reference in one step (the readers
+below), calls one plain function of lift_core with arrays and settings, writes its output group (marked complete last)
+and returns a `StageRef`. The flow plans the trajectory once and hands the plan to the tasks that need it.
 
 Cache keys (`StageCache`): bump a stage's version when its algorithm changes what it writes.
 """
@@ -14,14 +15,14 @@ import numpy as np
 from prefect import get_run_logger, task
 
 from lift_core import pipeline
-from lift_core.alignment import register
+from lift_core.alignment import Registration, register
 from lift_core.config import InputSettings, LiftConfig
 from lift_core.generation.frames import VIDEO_SUFFIXES
 from lift_core.images import ImageError, content_digest, fit_to_size, read_input_image
 from lift_core.matching.base import PairPointmaps
 from lift_core.splatting.gaussians import PARAMS, Gaussians
 from lift_core.store import Store
-from lift_core.trajectory import plan_trajectory
+from lift_core.trajectory import Plan
 from tasks.progress import ProgressBar
 from tasks.workspace import StageCache, StageRef, Workspace, digest
 
@@ -66,15 +67,11 @@ def _read(store: Store, ref: StageRef, name: str) -> np.ndarray:
     return store.read_array(f"{ref.group}/{name}")[0]
 
 
-def clip_frames(ws: Workspace, clips: list[StageRef]) -> dict[str, np.ndarray]:
+def read_views(ws: Workspace, image: StageRef, clips: list[StageRef], plan: Plan) -> np.ndarray:
+    """All views [V, H, W, 3] uint8 in plan order: the input image and each clip's frames."""
     store = ws.store()
-    return {c.facts["clip"]: _read(store, c, "frames") for c in clips}
-
-
-def all_views(ws: Workspace, image: StageRef, clips: list[StageRef], config: LiftConfig) -> np.ndarray:
-    """All views [V, H, W, 3] uint8 in plan order."""
-    return pipeline.assemble_views(plan_trajectory(config.trajectory), _read(ws.store(), image, "image"),
-                                   clip_frames(ws, clips))
+    frames = {c.facts["clip"]: _read(store, c, "frames") for c in clips}
+    return pipeline.assemble_views(plan, _read(store, image, "image"), frames)
 
 
 # --- ingest -------------------------------------------------------------------------------------------------------
@@ -106,12 +103,12 @@ GENERATE = StageCache(stage="clip", version="1", parts=lambda p: [p["anchor"].ke
 
 
 @task(name="generate-clip", cache_policy=GENERATE, tags=["gpu"], **PERSIST)
-def generate_clip(ws: Workspace, image: StageRef, anchor: StageRef, clip_id: str, config: LiftConfig) -> StageRef:
-    """Generate clip `clip_id` from its anchor (the input image, or the parent clip's last frame); store `frames`
-    [T, H, W, 3] uint8 chunked per frame, frame 0 = the anchor."""
+def generate_clip(ws: Workspace, image: StageRef, anchor: StageRef, clip_id: str, plan: Plan,
+                  config: LiftConfig) -> StageRef:
+    """Generate clip `clip_id` of `plan` from its anchor (the input image, or the parent clip's last frame); store
+    `frames` [T, H, W, 3] uint8 chunked per frame, frame 0 = the anchor."""
     key = GENERATE.key(locals())
     store = ws.store()
-    plan = plan_trajectory(config.trajectory)
     clip = plan.clip(clip_id)
     anchor_frame = _read(store, anchor, "image") if anchor.stage == "input" else _read(store, anchor, "frames")[-1]
     frames, facts = pipeline.generate_clip(plan, clip, anchor_frame, config)
@@ -128,10 +125,10 @@ DEPTH = StageCache(stage="mono-depth", version="1",
 
 
 @task(name="estimate-depth", cache_policy=DEPTH, tags=["gpu"], **PERSIST)
-def estimate_depth(ws: Workspace, image: StageRef, clips: list[StageRef], config: LiftConfig) -> StageRef:
+def estimate_depth(ws: Workspace, image: StageRef, clips: list[StageRef], plan: Plan, config: LiftConfig) -> StageRef:
     """Monocular depth of every view; store `mono` [V, H, W] float32 with its kind (depth or disparity)."""
     key = DEPTH.key(locals())
-    views = all_views(ws, image, clips, config)
+    views = read_views(ws, image, clips, plan)
     maps, facts = pipeline.estimate_depths(views, config.depth, ProgressBar("depth", get_run_logger()))
     group = ws.group(image.image, "mono-depth", key)
     ws.store().write_array(group, "mono", maps, chunks=(1,) + maps.shape[1:], attrs={"kind": facts["kind"]})
@@ -147,12 +144,11 @@ MATCH = StageCache(stage="pointmaps", version="1",
 
 
 @task(name="match-pairs", cache_policy=MATCH, tags=["gpu"], **PERSIST)
-def match_pairs(ws: Workspace, image: StageRef, clips: list[StageRef], config: LiftConfig) -> StageRef:
+def match_pairs(ws: Workspace, image: StageRef, clips: list[StageRef], plan: Plan, config: LiftConfig) -> StageRef:
     """Pointmaps of the pair graph (chain: each view with its predecessor); store pairs [P, 2] and the pointmaps
     pts_i, pts_j_in_i [P, h, w, 3], conf_i, conf_j [P, h, w] float32 (each in the pair's first camera)."""
     key = MATCH.key(locals())
-    views = all_views(ws, image, clips, config)
-    plan = plan_trajectory(config.trajectory)
+    views = read_views(ws, image, clips, plan)
     pms, facts = pipeline.match_views(views, plan, config.matching, pipeline.input_K(config),
                                       ProgressBar("matching", get_run_logger()))
     store, group = ws.store(), ws.group(image.image, "pointmaps", key)
@@ -180,11 +176,13 @@ REGISTRATION_ARRAYS = ("c2w", "K", "depth", "conf", "points", "colours")
 
 
 @task(name="align", cache_policy=ALIGN, **PERSIST)
-def align(ws: Workspace, image: StageRef, matches: StageRef, clips: list[StageRef], config: LiftConfig) -> StageRef:
+def align(ws: Workspace, image: StageRef, matches: StageRef, clips: list[StageRef], plan: Plan,
+          config: LiftConfig) -> StageRef:
     """Shared focal, chained poses and global alignment; store c2w [V, 4, 4] float64 (OpenCV, view 0 = identity),
     K [3, 3] for the pointmap size, coarse depth and conf [V, h, w] float32, points [M, 3] float32, colours [M, 3]."""
     key = ALIGN.key(locals())
-    registration = register(all_views(ws, image, clips, config), read_pairs(ws, matches), config.alignment)
+    views, pairs = read_views(ws, image, clips, plan), read_pairs(ws, matches)
+    registration = register(views, pairs, config.alignment)
     store, group = ws.store(), ws.group(image.image, "registration", key)
     for name in REGISTRATION_ARRAYS:
         store.write_array(group, name, getattr(registration, name))
@@ -194,15 +192,10 @@ def align(ws: Workspace, image: StageRef, matches: StageRef, clips: list[StageRe
     return StageRef(stage="registration", key=key, image=image.image, group=group, facts=facts)
 
 
-def pointmap_size(registration: StageRef) -> tuple[int, int]:
-    """(width, height) of the registration's pointmaps, which its K is for."""
-    w, h = registration.facts["pointmap_size"]
-    return int(w), int(h)
-
-
-def read_registration(ws: Workspace, ref: StageRef) -> dict[str, np.ndarray]:
+def read_registration(ws: Workspace, ref: StageRef) -> Registration:
     store = ws.store()
-    return {name: _read(store, ref, name) for name in REGISTRATION_ARRAYS}
+    arrays = {name: _read(store, ref, name) for name in REGISTRATION_ARRAYS}
+    return Registration(**arrays, log=store.group_attrs(ref.group).get("log", {}))
 
 
 # --- stage 3b: depth calibration ----------------------------------------------------------------------------------
@@ -218,9 +211,8 @@ def calibrate_depth(ws: Workspace, image: StageRef, mono: StageRef, registration
     (0 = invalid) in the registration's units."""
     key = CALIBRATE.key(locals())
     store = ws.store()
-    maps, attrs = store.read_array(f"{mono.group}/mono")
-    reg = read_registration(ws, registration)
-    depth, fits = pipeline.calibrate_views(maps, attrs["kind"], reg["depth"], reg["conf"], config.depth)
+    (maps, attrs), reg = store.read_array(f"{mono.group}/mono"), read_registration(ws, registration)
+    depth, fits = pipeline.calibrate_views(maps, attrs["kind"], reg.depth, reg.conf, config.depth)
     group = ws.group(image.image, "depth", key)
     store.write_array(group, "depth", depth, chunks=(1,) + depth.shape[1:], attrs={"kind": "depth", "units": "scene"})
     fitted = [f for f in fits if "scale" in f]
@@ -240,35 +232,26 @@ TRAIN = StageCache(stage="gaussians", version="1",
 
 @task(name="train", cache_policy=TRAIN, tags=["gpu"], **PERSIST)
 def train(ws: Workspace, image: StageRef, clips: list[StageRef], registration: StageRef, calibrated: StageRef,
-          config: LiftConfig) -> StageRef:
+          plan: Plan, config: LiftConfig) -> StageRef:
     """Distortion-aware training from the registered points; store the canonical Gaussians (means [N, 3], quats
     [N, 4] wxyz, log_scales [N, 3], opacity_logits [N], sh [N, 16, 3]) and the training log. A killed run resumes
     from `<workspace>/checkpoints/<key>.pt`."""
-    from lift_core.splatting.losses import LPIPS
-
     key = TRAIN.key(locals())
     logger = get_run_logger()
-    store = ws.store()
-    reg = read_registration(ws, registration)
-    depth = _read(store, calibrated, "depth")
-    data = pipeline.training_data(all_views(ws, image, clips, config), reg["c2w"], reg["K"],
-                                  pointmap_size(registration), depth, plan_trajectory(config.trajectory),
-                                  config.training)
-    lpips = None
-    if config.training.w_lpips > 0:
-        if LPIPS.available("alex"):
-            lpips = LPIPS("alex")
-        else:
-            logger.warning("training.w_lpips > 0 but the LPIPS weights are not installed: training without LPIPS")
+    views, reg = read_views(ws, image, clips, plan), read_registration(ws, registration)
+    depth = _read(ws.store(), calibrated, "depth")
+    lpips, warning = pipeline.training_lpips(config.training)
+    if warning:
+        logger.warning(warning)
     checkpoint = ws.checkpoints / f"{key}.pt"
-    gaussians, log = pipeline.train_gaussians(reg["points"], reg["colours"], data, config.training, checkpoint,
+    gaussians, log = pipeline.train_gaussians(views, reg, depth, plan, config.training, checkpoint,
                                               ProgressBar("training", logger), lpips)
-    group = ws.group(image.image, "gaussians", key)
+    store, group = ws.store(), ws.group(image.image, "gaussians", key)
     for name in PARAMS:
         store.write_array(group, name, getattr(gaussians, name).numpy())
     facts = {"gaussians": len(gaussians), "iterations": int(log["loss"][-1]["step"]) if log["loss"] else 0,
              "resumed_from": log["resumed_from"], "lpips_loss": lpips is not None,
-             "train_views": len(data.views), "held_out_views": len(data.eval_views),
+             "train_views": log["train_views"], "held_out_views": log["held_out_views"],
              "device": log["device"], "rasterizer": log["rasterizer"]}
     store.mark_complete(group, sh_degree=gaussians.sh_degree, log=_jsonable(log), **facts)
     checkpoint.unlink(missing_ok=True)
