@@ -151,3 +151,19 @@ def benchmark(dataset: str, root: str, scenes: list[str] | None = None,
                           description=f"{dataset}: one row per scene")
     create_markdown_artifact(key="benchmark-summary", markdown=markdown, description=f"{dataset} benchmark")
     return {"rows": rows, "summary": summary}
+
+
+def run_benchmark(dataset: str, root: str, scenes: list[str] | None, options: EvaluateOptions, workers: int = 1,
+                  dask: str | None = None) -> tuple[dict | None, str | None]:
+    """Run the `benchmark` flow in this process, its scenes `workers` at a time or on the Dask cluster at address
+    `dask` (prefect-dask); return ({"rows", "summary"}, None), or (None, the error) when the flow itself failed."""
+    flow_ = benchmark
+    if dask:
+        from prefect_dask import DaskTaskRunner
+
+        flow_ = benchmark.with_options(task_runner=DaskTaskRunner(address=dask))
+    state = flow_(dataset, root, scenes, options, workers, return_state=True)
+    if state.is_completed():
+        return state.result(), None
+    error = state.result(raise_on_failure=False)
+    return None, f"{type(error).__name__}: {error}" if isinstance(error, BaseException) else str(state.name)

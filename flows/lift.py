@@ -133,3 +133,14 @@ def lift(image: str, options: LiftOptions = LiftOptions()) -> dict:
     report["out"] = str(out)
     write_report(report, out)
     return report
+
+
+def run_lift(image: str, options: LiftOptions, workers: int | None = None) -> tuple[dict | None, str | None]:
+    """Run the `lift` flow in this process (`workers` parallel tasks, default 4); return (its report, None), or
+    (None, the error) when a stage failed: the finished stages stay in the workspace for the next run."""
+    flow_ = lift.with_options(task_runner=ThreadPoolTaskRunner(max_workers=workers)) if workers else lift
+    state = flow_(image, options, return_state=True)
+    if state.is_completed():
+        return state.result(), None
+    error = state.result(raise_on_failure=False)
+    return None, f"{type(error).__name__}: {error}" if isinstance(error, BaseException) else str(state.name)

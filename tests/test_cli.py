@@ -68,7 +68,8 @@ def test_doctor_reports_backends_and_missing_checkpoints(tmp_path, capsys):
     assert main(["doctor", "--config", str(config), "--json"]) == 0
     rows = last_json(capsys)["backends"]
     assert rows["matching:flow"]["ok"] and rows["rasterizer:torch"]["ok"]
-    assert rows["checkpoint:depth"] == {"ok": False, "why": f"{tmp_path / 'absent.onnx'} does not exist"}
+    assert rows["checkpoint:depth"] == {"ok": False, "why": f"depth.checkpoint = {tmp_path / 'absent.onnx'}: does not "
+                                                            "exist; point it at a Depth Anything V2 .onnx file"}
     import torch
 
     if not torch.cuda.is_available():
@@ -81,7 +82,7 @@ def test_doctor_reports_backends_and_missing_checkpoints(tmp_path, capsys):
 
 
 def test_scene_lists_resolve_names_files_and_presets(tmp_path):
-    from flows.cli import UsageError, scene_list
+    from lift_core.evaluation.datasets import DatasetError, scene_list
 
     assert scene_list(None, "llff") is None
     assert scene_list("fern, room", "llff") == ["fern", "room"]
@@ -90,9 +91,9 @@ def test_scene_lists_resolve_names_files_and_presets(tmp_path):
     custom = tmp_path / "mine.yaml"
     custom.write_text("dataset: colmap\nscenes: [a, b]\n")
     assert scene_list(str(custom), "colmap") == ["a", "b"]
-    with pytest.raises(UsageError, match="lists colmap scenes, not tnt"):
+    with pytest.raises(DatasetError, match="lists colmap scenes, not tnt"):
         scene_list(str(custom), "tnt")
-    with pytest.raises(UsageError, match="no such scene-list file"):
+    with pytest.raises(DatasetError, match="no such scene-list file"):
         scene_list(str(tmp_path / "none.yaml"), "colmap")
 
 

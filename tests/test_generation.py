@@ -99,13 +99,19 @@ def test_frames_backend_reads_folders_and_videos_and_checks_them(tmp_path):
 
 def test_generate_command_writes_clips_and_cameras(tmp_path, capsys):
     image = tmp_path / "in.png"
-    cv2.imwrite(str(image), (np.random.default_rng(0).random((48, 64, 3)) * 255).astype(np.uint8))
+    cv2.imwrite(str(image), (np.random.default_rng(0).random((64, 96, 3)) * 255).astype(np.uint8))
     assert main(["generate", str(image), "--backend", "warp", "--plan", "tiny", "--out", str(tmp_path / "o"), "--json"]) == 0
     summary = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
     assert summary["clips"] == 4 and summary["views"] == 13 and summary["weight_free"] is True
     cameras = json.loads((tmp_path / "o" / "cameras.json").read_text())
     assert len(cameras["views"]) == 13 and cameras["backend"] == "warp"
     assert len(list((tmp_path / "o" / "clips" / "left").glob("*.png"))) == 4
+    # the folder it writes is the frames backend's layout: read back, the clips are the same pixels
+    assert main(["generate", str(image), "--backend", "frames", "--frames-dir", str(tmp_path / "o" / "clips"),
+                 "--plan", "tiny", "--out", str(tmp_path / "again"), "--json"]) == 0
+    for name in ("left/003.png", "down/002.png"):
+        assert np.array_equal(cv2.imread(str(tmp_path / "o" / "clips" / name)),
+                              cv2.imread(str(tmp_path / "again" / "clips" / name)))
     (tmp_path / "bad.png").write_text("not an image")
     assert main(["generate", str(tmp_path / "bad.png"), "--plan", "tiny", "--out", str(tmp_path / "p")]) == 2
     assert "not a readable image" in capsys.readouterr().err

@@ -366,3 +366,25 @@ def write_scene_folder(out: str | Path, scene_settings: SceneSettings, trajector
             "clip_of_view": list(plan.clip_of_view)}
     (out / "scene.json").write_text(json.dumps(meta, indent=1))
     return meta
+
+
+def scene_list(value: str | None, dataset: str) -> list[str] | None:
+    """The scenes a benchmark names: `a,b,c`, a scene-list YAML file, or the name of one in configs/scenes/ (e.g.
+    `llff`); None for every scene of the root. A list file holds `dataset:` and `scenes: [...]`."""
+    import yaml
+
+    from lift_core.config import CONFIG_DIR
+
+    if not value:
+        return None
+    path = Path(value) if value.endswith((".yaml", ".yml")) else CONFIG_DIR / "scenes" / f"{value}.yaml"
+    if not path.is_file():
+        if value.endswith((".yaml", ".yml")):
+            raise DatasetError(f"--scenes {value}: no such scene-list file")
+        return [name.strip() for name in value.split(",") if name.strip()]
+    data = yaml.safe_load(path.read_text()) or {}
+    if not isinstance(data, dict) or not isinstance(data.get("scenes"), list):
+        raise DatasetError(f"{path}: a scene list needs `dataset:` and `scenes: [...]`")
+    if data.get("dataset", dataset) != dataset:
+        raise DatasetError(f"{path}: lists {data['dataset']} scenes, not {dataset}; pass --dataset {data['dataset']}")
+    return [str(name) for name in data["scenes"]] or None          # an empty list: every scene in the root

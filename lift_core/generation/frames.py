@@ -1,4 +1,5 @@
-"""`frames` generator: the user's own clips (from any video model), one per clip of the plan, validated.
+"""`frames` generator: the user's own clips (from any video model), one per clip of the plan, validated; and
+`write_clips`, which runs any generator over a plan into that same layout (what `lift3d generate` writes).
 
 Layout under `frames_dir`: a clip with id "left/up" is the folder `left/up/` (image files, in natural name order) or the
 video `left/up.mp4` (or .mov, .avi, .mkv, .webm). A clip has either T frames (frame 0 = its anchor, replaced by the
@@ -8,13 +9,15 @@ anchor's size.
 
 from __future__ import annotations
 
+import json
 import re
 from pathlib import Path
 
 import cv2
 import numpy as np
 
-from lift_core.generation.base import ClipRequest
+from lift_core.generation.base import ClipRequest, FrameGenerator, run_plan
+from lift_core.trajectory import Plan
 
 IMAGE_SUFFIXES = {".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff", ".webp"}
 VIDEO_SUFFIXES = (".mp4", ".mov", ".avi", ".mkv", ".webm")
@@ -92,3 +95,37 @@ class FramesGenerator:
                                   f"{request.anchor.shape[1]}x{request.anchor.shape[0]}; resize the clip to match")
         frames[0] = request.anchor
         return np.stack(frames).astype(np.uint8)
+
+
+def write_clips(out: str | Path, generator: FrameGenerator, plan: Plan, image: np.ndarray, K: np.ndarray, seed: int,
+                on_clip=None) -> dict:
+    """Generate every clip of `plan` from `image` [H, W, 3] uint8 (K [3, 3] its intrinsics) into `out`:
+    `clips/<clip id>/NNN.png` (readable back by this backend with `frames_dir: out/clips`) and `cameras.json` (K,
+    every view's c2w, stamp, clip and predecessor, the clips' tree); `on_clip(done, total, clip_id)` after each clip.
+    Return the summary {"out", "backend", "weight_free", "clips", "views"}."""
+    out = Path(out)
+    done = []
+
+    def save(clip, frames):
+        folder = out / "clips" / clip.id
+        folder.mkdir(parents=True, exist_ok=True)
+        for k, frame in enumerate(frames):
+            cv2.imwrite(str(folder / f"{k:03d}.png"), cv2.cvtColor(frame, cv2.COLOR_RGB2BGR))
+        done.append(clip.id)
+        if on_clip is not None:
+            on_clip(len(done), len(plan.clips), clip.id)
+
+    run_plan(generator, plan, image, K, seed, on_clip=save)
+    cameras = {
+        "convention": "OpenCV c2w relative to the input view (view 0); K in pixels, pixel centres at +0.5",
+        "backend": generator.name,
+        "weight_free": generator.weight_free,
+        "K": np.asarray(K).tolist(),
+        "views": [{"view": v, "clip": plan.clip_of_view[v], "predecessor": int(plan.predecessor[v]),
+                   "stamp": plan.stamps[v].tolist(), "c2w": plan.c2w[v].tolist()} for v in range(plan.num_views)],
+        "clips": [{"id": c.id, "level": c.level, "direction": c.direction, "parent": c.parent, "views": list(c.views)}
+                  for c in plan.clips],
+    }
+    (out / "cameras.json").write_text(json.dumps(cameras, indent=1))
+    return {"out": str(out), "backend": generator.name, "weight_free": generator.weight_free, "clips": len(done),
+            "views": plan.num_views}

@@ -1,0 +1,32 @@
+"""The `lift3d` command line (docs/cli.md), a module per command group: `scenes` (plan, synth, generate), `runs`
+(lift, evaluate, render, export, doctor) and `bench`. Each command parses its arguments, calls one function of flows/
+or lift_core/ and prints. Every `--json` output is one JSON object on the last line of stdout; logs go to stderr; a
+wrong argument exits with 2 and a message naming it."""
+
+from __future__ import annotations
+
+import argparse
+import sys
+
+from flows.cli import bench, runs, scenes
+from flows.cli.common import UsageError
+from lift_core.config import ConfigError
+
+__all__ = ["UsageError", "build_parser", "main"]
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog="lift3d", description="LiftImage3D as a workflow: one image to 3D Gaussians.")
+    sub = parser.add_subparsers(dest="command", required=True)
+    for group in (scenes, runs, bench):
+        group.add_parsers(sub)
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    try:
+        return args.func(args)
+    except (ConfigError, UsageError, FileNotFoundError, ValueError, RuntimeError) as exc:
+        print(f"lift3d {args.command}: error: {exc}", file=sys.stderr)
+        return 2

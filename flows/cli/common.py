@@ -1,0 +1,40 @@
+"""What the command groups share: the usage error, the one-line JSON output, settings read from arguments."""
+
+from __future__ import annotations
+
+import json
+
+from lift_core.config import LiftConfig, TrajectorySettings, load_config, validate_settings, with_overrides
+
+
+class UsageError(ValueError):
+    """A command-line argument is wrong; the message says which and how to fix it."""
+
+
+def emit(payload: dict, as_json: bool) -> None:
+    """Print `payload`: one JSON line with --json, else `key: value` lines."""
+    if as_json:
+        print(json.dumps(payload, separators=(",", ":")))
+    else:
+        for key, value in payload.items():
+            print(f"{key}: {value}")
+
+
+def config_of(args) -> LiftConfig:
+    """The config named by --config (a preset or a YAML file; the defaults without one) with --set overrides."""
+    config = load_config(args.config) if getattr(args, "config", None) else LiftConfig()
+    return with_overrides(config, getattr(args, "set", None) or [])
+
+
+def trajectory_of(name: str, option: str = "--plan") -> TrajectorySettings:
+    """A trajectory preset named on the command line."""
+    return validate_settings(TrajectorySettings, name, f"{option} {name}")
+
+
+def refuse_unmet(config: LiftConfig) -> None:
+    """Raise UsageError listing the checkpoints and devices `config` needs and this machine lacks."""
+    from lift_core.pipeline import unmet_requirements
+
+    unmet = unmet_requirements(config)
+    if unmet:
+        raise UsageError("this configuration cannot run here:\n  " + "\n  ".join(unmet))

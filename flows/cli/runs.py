@@ -1,0 +1,170 @@
+"""`lift3d lift`, `evaluate`, `render`, `export` and `doctor`: the flows, and what a run folder holds."""
+
+from __future__ import annotations
+
+import json
+import sys
+from pathlib import Path
+
+from flows.cli.common import UsageError, config_of, emit, refuse_unmet
+from lift_core.config import validate_settings
+
+
+def cmd_lift(args) -> int:
+    """Lift one image with the `lift` flow; exit 0 when every stage finished, 1 when a stage failed, 2 on bad input."""
+    from lift_core.images import read_input_image
+
+    config = config_of(args)
+    read_input_image(args.image, config.input.min_side, config.input.max_side)   # fail before Prefect starts
+    refuse_unmet(config)
+    from flows.lift import LiftOptions, run_lift
+
+    options = LiftOptions(config=args.config, set=args.set or [], workspace=args.workspace, out=args.out)
+    report, error = run_lift(args.image, options, args.workers)
+    if report is None:
+        print(f"lift3d lift: the run failed: {error}", file=sys.stderr)
+        print("lift3d lift: finished stages are kept in the workspace; run the same command again to resume",
+              file=sys.stderr)
+        emit({"status": "failed", "error": error}, args.json)
+        return 1
+    out = Path(report["out"])
+    emit({"status": "ok", "out": str(out), "ply": str(out / "gaussians.ply"), "video": str(out / "video.mp4"),
+          "report": str(out / "report.md"), "seconds": report["seconds"], "gaussians": report["counts"]["gaussians"],
+          "views": report["counts"]["views"], "stages": {row["stage"]: row["state"] for row in report["stages"]}},
+         args.json)
+    return 0
+
+
+def cmd_evaluate(args) -> int:
+    """Run the `benchmark` flow; print one JSON line per scene row, then the summary (exit 1 if a scene failed)."""
+    from lift_core.evaluation.datasets import scene_folders, scene_list
+
+    config = config_of(args)
+    scenes = scene_list(args.scenes, args.dataset)
+    scene_folders(args.dataset, args.root, scenes)            # bad kind, root or names: fail before Prefect starts
+    refuse_unmet(config)
+    if args.dask:
+        try:
+            import prefect_dask  # noqa: F401
+        except ImportError:
+            raise UsageError("--dask needs prefect-dask: pip install prefect-dask") from None
+    from flows.evaluate import EvaluateOptions, run_benchmark
+
+    options = EvaluateOptions(config=args.config, set=args.set or [], workspace=args.workspace, out=args.out)
+    result, error = run_benchmark(args.dataset, str(Path(args.root).resolve()), scenes, options, args.workers,
+                                  args.dask)
+    if result is None:
+        print(f"lift3d evaluate: the benchmark failed: {error}", file=sys.stderr)
+        emit({"status": "failed", "error": error}, args.json)
+        return 1
+    summary = result["summary"]
+    if args.json:
+        for row in result["rows"]:
+            print(json.dumps(row, separators=(",", ":"), default=float))
+        print(json.dumps(summary, separators=(",", ":")))
+    else:
+        print((Path(summary["parquet"]).parent / "summary.md").read_text())
+    return 1 if summary["failed"] else 0
+
+
+def _run_config(run: str):
+    """The settings a run folder was lifted with (its report.json)."""
+    from lift_core.config import LiftConfig
+
+    path = Path(run) / "report.json"
+    if not path.is_file():
+        raise UsageError(f"{run}: not a lift run folder (no report.json); pass the --out folder of `lift3d lift`")
+    return validate_settings(LiftConfig, json.loads(path.read_text())["settings"], str(path))
+
+
+def cmd_render(args) -> int:
+    """Render a run folder's Gaussians along its video loop (another frame count or width if asked) into an mp4."""
+    from lift_core.export import render_run
+    from tasks.progress import ProgressBar
+
+    config = _run_config(args.run)
+    frames = args.frames or config.output.video_frames
+    out = Path(args.out) if args.out else Path(args.run) / f"video-{frames}.mp4"
+    emit(render_run(args.run, config, frames, args.width, args.sweep or config.output.video_sweep,
+                    args.fps or config.output.video_fps, out, ProgressBar("render")), args.json)
+    return 0
+
+
+def cmd_export(args) -> int:
+    """Convert a run's (or any) 3DGS PLY to another format."""
+    from lift_core.splatting.gaussians import load_ply, save_ply, save_splat
+
+    source = Path(args.source)
+    ply = source / "gaussians.ply" if source.is_dir() else source
+    if not ply.is_file():
+        raise UsageError(f"{args.source}: no gaussians.ply there; pass a lift run folder or a 3DGS PLY file")
+    out = Path(args.out)
+    if out.exists() and not args.overwrite:
+        raise UsageError(f"{out}: exists; choose another path or pass --overwrite")
+    g = load_ply(ply)
+    {"splat": save_splat, "ply": save_ply}[args.format](g, out)
+    emit({"out": str(out), "format": args.format, "gaussians": len(g)}, args.json)
+    return 0
+
+
+def cmd_doctor(args) -> int:
+    """Say which backends can run here and why not, from the config's settings (no model is loaded)."""
+    from lift_core.pipeline import backend_report
+
+    rows = backend_report(config_of(args))
+    if args.json:
+        emit({"backends": rows}, True)
+    else:
+        for name, row in rows.items():
+            print(f"{'ok ' if row['ok'] else 'no '} {name:24s} {row['why']}")
+    return 0
+
+
+def add_parsers(sub) -> None:
+    p = sub.add_parser("lift", help="lift one image to 3D Gaussians (the lift flow)")
+    p.add_argument("image", help="the photo (8-bit RGB PNG or JPEG)")
+    p.add_argument("--config", default="cpu-small", help="config preset or YAML file (default: cpu-small)")
+    p.add_argument("--set", action="append", metavar="KEY=VALUE", help="override a setting, e.g. "
+                   "training.vanilla_iterations=200 (repeatable)")
+    p.add_argument("--out", help="run folder (default: <workspace>/runs/<image stem>-<digest>)")
+    p.add_argument("--workspace", help="workspace folder (default: $LIFT3D_WORKSPACE or ~/.cache/lift3d)")
+    p.add_argument("--workers", type=int, help="parallel tasks (default 4)")
+    p.add_argument("--json", action="store_true")
+    p.set_defaults(func=cmd_lift)
+
+    p = sub.add_parser("evaluate", help="the single-view benchmark on a dataset (the benchmark flow)")
+    p.add_argument("--dataset", required=True, help="dataset kind: llff, dl3dv, tnt, colmap, synthetic")
+    p.add_argument("--root", required=True, help="the dataset folder (its sub-folders are scenes), or one scene")
+    p.add_argument("--scenes", help="a,b,c; a scene-list YAML; or a list in configs/scenes/ (llff, dl3dv, tnt)")
+    p.add_argument("--config", default="cpu-small", help="config preset or YAML file (default: cpu-small)")
+    p.add_argument("--set", action="append", metavar="KEY=VALUE", help="override a setting, e.g. "
+                   "evaluation.refine_iterations=200 (repeatable)")
+    p.add_argument("--workers", type=int, default=1, help="scenes evaluated at once (default 1)")
+    p.add_argument("--dask", metavar="ADDRESS", help="run scenes on a Dask cluster (needs prefect-dask)")
+    p.add_argument("--workspace", help="workspace folder (default: $LIFT3D_WORKSPACE or ~/.cache/lift3d)")
+    p.add_argument("--out", required=True, help="results folder: results.parquet, summary.md, scenes/<scene>/")
+    p.add_argument("--json", action="store_true", help="one JSON line per scene row, then the summary")
+    p.set_defaults(func=cmd_evaluate)
+
+    p = sub.add_parser("render", help="render a lift run's Gaussians along its video loop into an mp4")
+    p.add_argument("run", help="a lift run folder")
+    p.add_argument("--frames", type=int, help="frames in the loop (default: the run's output.video_frames)")
+    p.add_argument("--width", type=int, help="video width (height follows the aspect)")
+    p.add_argument("--sweep", type=float, help="how far towards the clips' ends the loop reaches (0-1]")
+    p.add_argument("--fps", type=int)
+    p.add_argument("--out", help="mp4 path (default: <run>/video-<frames>.mp4)")
+    p.add_argument("--json", action="store_true")
+    p.set_defaults(func=cmd_render)
+
+    p = sub.add_parser("export", help="write a run's (or any 3DGS PLY's) Gaussians as .splat or PLY")
+    p.add_argument("source", help="a lift run folder or a 3DGS PLY file")
+    p.add_argument("--format", choices=["splat", "ply"], default="splat")
+    p.add_argument("--out", required=True, help="output file")
+    p.add_argument("--overwrite", action="store_true")
+    p.add_argument("--json", action="store_true")
+    p.set_defaults(func=cmd_export)
+
+    p = sub.add_parser("doctor", help="which backends, checkpoints, CUDA and gsplat are usable here, and why not")
+    p.add_argument("--config", help="config YAML or preset whose checkpoints are checked")
+    p.add_argument("--json", action="store_true")
+    p.set_defaults(func=cmd_doctor)
