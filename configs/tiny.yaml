@@ -13,7 +13,7 @@ matching:
   focal_from_input: true
 alignment:
   iterations: 30
-  voxel_size: 0.04        # a coarse point cloud: few Gaussians, fast iterations
+  voxel_size: 0.08        # a coarse point cloud: few Gaussians (about 5k), fast iterations
 depth:
   backend: prior
 generation:

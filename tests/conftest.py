@@ -1,4 +1,5 @@
-"""Shared fixtures: where the real test data lives (../shared/data beside the repository, or $LIFT3D_SHARED_DATA)."""
+"""Shared fixtures: where the real test data lives (../shared/data beside the repository, or $LIFT3D_SHARED_DATA),
+and the environment `lift3d` child processes run in."""
 
 from __future__ import annotations
 
@@ -40,3 +41,15 @@ def fountain(shared_data) -> Path:
 def photo() -> Path:
     """The photograph bundled with the repository (scikit-image's coffee.png, CC0)."""
     return REPO / "docs" / "examples" / "coffee.png"
+
+
+@pytest.fixture(scope="session")
+def child_env() -> dict[str, str]:
+    """The environment for `lift3d` child processes: this session's one ephemeral Prefect server (the one the tests'
+    in-process flows use), so a child talks to it instead of starting and migrating a server of its own (20-40 s
+    each)."""
+    from prefect.server.api.server import SubprocessASGIServer
+
+    server = SubprocessASGIServer()          # the process-wide instance the ephemeral client uses
+    server.start()
+    return {**os.environ, "PREFECT_API_URL": server.api_url}

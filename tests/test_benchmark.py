@@ -9,7 +9,6 @@ import os
 import signal
 import subprocess
 import sys
-import time
 from pathlib import Path
 
 import pyarrow.parquet as pq
@@ -17,16 +16,17 @@ import pytest
 
 from lift_core.config import RenderSettings, SceneSettings, TrajectorySettings
 from lift_core.evaluation.datasets import write_scene_folder
+from tests.processes import wait_for
 
 pytestmark = pytest.mark.slow
 REPO = Path(__file__).resolve().parent.parent
 FAST = ["--config", "tiny", "--set", "evaluation.refine_iterations=10", "--set", "evaluation.gt_views=2"]
 
 
-def evaluate(root, ws, out, *extra):
+def evaluate(root, ws, out, env, *extra):
     return subprocess.Popen([sys.executable, "-m", "flows.cli", "evaluate", "--dataset", "synthetic", "--root",
                              str(root), "--workspace", str(ws), "--out", str(out), "--json", *FAST, *extra],
-                            cwd=REPO, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                            cwd=REPO, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
                             start_new_session=True)
 
 
@@ -46,22 +46,18 @@ def dataset(tmp_path_factory):
     return root
 
 
-def test_killed_benchmark_resumes_with_only_the_unfinished_scenes(dataset, tmp_path):
+def test_killed_benchmark_resumes_with_only_the_unfinished_scenes(dataset, tmp_path, child_env):
     ws, out = tmp_path / "ws", tmp_path / "out"
-    proc = evaluate(dataset, ws, out)
-    deadline = time.time() + 600
+    proc = evaluate(dataset, ws, out, child_env)
     # Kill once the first scene's row is recorded and the second scene's lift has committed its first stage (so
     # stages inside a scene are durable as they finish, not only when the scene does).
-    while time.time() < deadline:
-        assert proc.poll() is None, proc.communicate()
-        if len(list((ws / "results").glob("scene-*"))) == 1 and len(list((ws / "results").glob("input-*"))) == 2:
-            break
-        time.sleep(0.2)
+    wait_for(lambda: len(list((ws / "results").glob("scene-*"))) == 1 and len(list((ws / "results").glob("input-*")))
+             == 2, 600, proc, "the first scene's row and the second scene's first stage")
     os.killpg(proc.pid, signal.SIGKILL)
     proc.wait()
     assert not (out / "results.parquet").exists()
 
-    code, lines = finish(evaluate(dataset, ws, out))
+    code, lines = finish(evaluate(dataset, ws, out, child_env))
     assert code == 0, lines
     rows, summary = lines[:-1], lines[-1]
     assert [r["scene"] for r in rows] == ["scene0", "scene1", "scene2"]
@@ -82,7 +78,7 @@ def test_killed_benchmark_resumes_with_only_the_unfinished_scenes(dataset, tmp_p
     write_scene_folder(dataset / "broken", SceneSettings(seed=5), TrajectorySettings.model_validate("tiny"),
                        RenderSettings(width=64, height=64))
     (dataset / "broken" / "images" / "0004.png").unlink()
-    code, lines = finish(evaluate(dataset, ws, out))
+    code, lines = finish(evaluate(dataset, ws, out, child_env))
     rows = {r["scene"]: r for r in lines[:-1]}
     assert code == 1 and lines[-1]["failed"] == 1 and lines[-1]["scenes"] == 4
     assert rows["broken"]["status"] == "failed" and "0004.png" in rows["broken"]["error"]

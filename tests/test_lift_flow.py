@@ -9,7 +9,6 @@ import shutil
 import signal
 import subprocess
 import sys
-import time
 from pathlib import Path
 
 import cv2
@@ -21,6 +20,7 @@ from plyfile import PlyData
 from flows.lift import LiftOptions, lift
 from lift_core import pipeline
 from tasks.workspace import Workspace
+from tests.processes import wait_for
 
 pytestmark = pytest.mark.slow
 REPO = Path(__file__).resolve().parent.parent
@@ -136,19 +136,18 @@ def _cli(*args, env=None):
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, start_new_session=True)
 
 
-def test_a_run_killed_during_training_resumes_and_reexecutes_only_the_unfinished_stages(tmp_path, photo):
+def test_a_run_killed_during_training_resumes_and_reexecutes_only_the_unfinished_stages(tmp_path, photo, child_env):
     ws, out = tmp_path / "ws", tmp_path / "run"
     long_training = ["--set", "training.vanilla_iterations=60", "--set", "training.distortion_iterations=0",
                      "--set", "training.checkpoint_every=5"]
-    proc = _cli("lift", photo, "--config", "tiny", "--workspace", ws, "--out", out, *long_training, "--json")
-    deadline = time.time() + 240
-    while time.time() < deadline and not list((ws / "checkpoints").glob("*.pt")):
-        assert proc.poll() is None, proc.communicate()
-        time.sleep(0.2)
+    proc = _cli("lift", photo, "--config", "tiny", "--workspace", ws, "--out", out, *long_training, "--json",
+                env=child_env)
+    wait_for(lambda: bool(list((ws / "checkpoints").glob("*.pt"))), 240, proc, "a training checkpoint")
     os.killpg(proc.pid, signal.SIGKILL)
     proc.wait()
     assert list((ws / "checkpoints").glob("*.pt")) and not (out / "report.json").exists()
-    again = _cli("lift", photo, "--config", "tiny", "--workspace", ws, "--out", out, *long_training, "--json")
+    again = _cli("lift", photo, "--config", "tiny", "--workspace", ws, "--out", out, *long_training, "--json",
+                 env=child_env)
     stdout, stderr = again.communicate(timeout=600)
     assert again.returncode == 0, stderr[-3000:]
     summary = json.loads(stdout.strip().splitlines()[-1])
@@ -161,11 +160,11 @@ def test_a_run_killed_during_training_resumes_and_reexecutes_only_the_unfinished
     assert report["counts"]["iterations"] == 60
 
 
-def test_two_images_lifted_at_once_into_one_workspace_both_complete(tmp_path, photo):
+def test_two_images_lifted_at_once_into_one_workspace_both_complete(tmp_path, photo, child_env):
     second = tmp_path / "mirrored.png"
     cv2.imwrite(str(second), cv2.flip(cv2.imread(str(photo)), 1))
     ws = tmp_path / "ws"
-    one_core_each = {**os.environ, "OMP_NUM_THREADS": "1"}      # two processes on two cores: no oversubscription
+    one_core_each = {**child_env, "OMP_NUM_THREADS": "1"}       # two processes on two cores: no oversubscription
     procs = [_cli("lift", image, "--config", "tiny", "--workspace", ws, "--out", tmp_path / name, "--json",
                   env=one_core_each)
              for image, name in ((photo, "a"), (second, "b"))]
