@@ -20,7 +20,8 @@ from tests.processes import wait_for
 
 pytestmark = pytest.mark.slow
 REPO = Path(__file__).resolve().parent.parent
-FAST = ["--config", "tiny", "--set", "evaluation.refine_iterations=10", "--set", "evaluation.gt_views=2"]
+FAST = ["--config", "tiny", "--set", "evaluation.refine_iterations=10", "--set", "evaluation.gt_views=2",
+        "--set", "input.width=96", "--set", "input.height=72"]
 
 
 def evaluate(root, ws, out, env, *extra):
@@ -84,16 +85,3 @@ def test_killed_benchmark_resumes_with_only_the_unfinished_scenes(dataset, tmp_p
     assert rows["broken"]["status"] == "failed" and "0004.png" in rows["broken"]["error"]
     assert all(rows[f"scene{i}"]["state"] == "Cached" for i in range(3))
     assert pq.read_table(out / "results.parquet").num_rows == 4
-
-
-def test_evaluate_refuses_bad_arguments_before_starting(dataset, tmp_path):
-    cases = [(["--dataset", "nerf", "--root", str(dataset)], "unknown dataset kind 'nerf'"),
-             (["--dataset", "synthetic", "--root", str(tmp_path / "none")], "no such folder"),
-             (["--dataset", "synthetic", "--root", str(dataset), "--scenes", "../etc"], "plain folder name"),
-             (["--dataset", "llff", "--root", str(dataset), "--scenes", "dl3dv"], "lists dl3dv scenes, not llff"),
-             (["--dataset", "synthetic", "--root", str(dataset), "--dask", "tcp://127.0.0.1:1"],
-              "--dask needs prefect-dask")]
-    for args, message in cases:
-        proc = subprocess.run([sys.executable, "-m", "flows.cli", "evaluate", *args, "--out", str(tmp_path / "o")],
-                              cwd=REPO, capture_output=True, text=True)
-        assert proc.returncode == 2 and message in proc.stderr, (args, proc.stderr)

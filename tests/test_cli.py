@@ -102,3 +102,22 @@ def test_bench_splat_refines_poses_only_on_the_synthetic_benchmark(capsys, tmp_p
     assert "--refine-poses needs --synthetic SEED" in capsys.readouterr().err
     assert main(["bench", "splat", "--synthetic", "0", "--refine-poses", "-1", "--json"]) == 2
     assert "--refine-poses" in capsys.readouterr().err
+
+
+def test_evaluate_refuses_bad_arguments_before_starting(tmp_path, capsys):
+    from lift_core.config import RenderSettings, SceneSettings, TrajectorySettings
+    from lift_core.evaluation.datasets import write_scene_folder
+
+    root = tmp_path / "data"
+    write_scene_folder(root / "scene0", SceneSettings(seed=0), TrajectorySettings.model_validate("tiny"),
+                       RenderSettings(width=16, height=16, supersample=1))
+    cases = [(["--dataset", "nerf", "--root", str(root)], "unknown dataset kind 'nerf'"),
+             (["--dataset", "synthetic", "--root", str(tmp_path / "none")], "no such folder"),
+             (["--dataset", "synthetic", "--root", str(root), "--scenes", "../etc"], "plain folder name"),
+             (["--dataset", "llff", "--root", str(root), "--scenes", "dl3dv"], "lists dl3dv scenes, not llff"),
+             (["--dataset", "synthetic", "--root", str(root), "--dask", "tcp://127.0.0.1:1"],
+              "--dask needs prefect-dask")]
+    for args, message in cases:
+        assert main(["evaluate", *args, "--out", str(tmp_path / "o")]) == 2, args
+        assert message in capsys.readouterr().err, args
+    assert not (tmp_path / "o").exists()

@@ -7,13 +7,14 @@ import numpy as np
 import pytest
 
 from flows.cli import main
-from lift_core.config import RenderSettings, SceneSettings, TrajectorySettings
+from lift_core.config import LiftConfig, RenderSettings, SceneSettings, TrajectorySettings
 from lift_core.generation import run_plan
 from lift_core.generation.base import clip_request
 from lift_core.generation.frames import FramesError, FramesGenerator
 from lift_core.generation.warp import WarpGenerator
 from lift_core.synthetic import default_intrinsics, make_scene, render
 from lift_core.trajectory import plan_trajectory
+from tasks.stages import _frames_source_digest
 
 RS = RenderSettings(width=256, height=256, supersample=2)
 
@@ -115,3 +116,14 @@ def test_generate_command_writes_clips_and_cameras(tmp_path, capsys):
     (tmp_path / "bad.png").write_text("not an image")
     assert main(["generate", str(tmp_path / "bad.png"), "--plan", "tiny", "--out", str(tmp_path / "p")]) == 2
     assert "not a readable image" in capsys.readouterr().err
+
+
+def test_frames_backend_keys_follow_the_content_of_each_clips_own_files(tmp_path):
+    (tmp_path / "left").mkdir()
+    (tmp_path / "left" / "000.png").write_bytes(b"frame a")
+    (tmp_path / "right.mp4").write_bytes(b"video b")
+    config = LiftConfig(generation={"backend": "frames", "frames_dir": str(tmp_path)})
+    left, right = _frames_source_digest(config, "left"), _frames_source_digest(config, "right")
+    (tmp_path / "left" / "000.png").write_bytes(b"frame a, edited")
+    assert _frames_source_digest(config, "left") != left and _frames_source_digest(config, "right") == right
+    assert left != right

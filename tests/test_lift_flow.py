@@ -182,17 +182,3 @@ def test_two_images_lifted_at_once_into_one_workspace_both_complete(tmp_path, ph
     inputs = [store.read_array(f"images/{r['image']['digest']}/input/{r['keys']['input']}/image")[0].astype(int)
               for r in reports]
     assert np.abs(inputs[0][:, ::-1] - inputs[1]).mean() < 0.2 * np.abs(inputs[0] - inputs[1]).mean()
-
-
-def test_frames_backend_keys_follow_the_content_of_each_clips_own_files(tmp_path):
-    from lift_core.config import LiftConfig
-    from tasks.stages import _frames_source_digest
-
-    (tmp_path / "left").mkdir()
-    (tmp_path / "left" / "000.png").write_bytes(b"frame a")
-    (tmp_path / "right.mp4").write_bytes(b"video b")
-    config = LiftConfig(generation={"backend": "frames", "frames_dir": str(tmp_path)})
-    left, right = _frames_source_digest(config, "left"), _frames_source_digest(config, "right")
-    (tmp_path / "left" / "000.png").write_bytes(b"frame a, edited")
-    assert _frames_source_digest(config, "left") != left and _frames_source_digest(config, "right") == right
-    assert left != right

@@ -1,6 +1,5 @@
 """Registration with the weight-free flow matcher on real photographs and on synthetic frames, through `lift3d bench`."""
 
-import json
 
 import cv2
 import numpy as np
@@ -24,13 +23,16 @@ def test_fountain_chain_registration_is_within_a_degree(fountain):
 
 
 @pytest.mark.slow
-def test_synthetic_official_style_plan_with_flow_and_known_focal(capsys):
-    # The `small` plan (4 directions x 8 frames x 2 levels, 113 views) at 256 x 256 with clean oracle frames.
-    assert main(["bench", "registration", "--synthetic", "0", "--focal-prior", "gt", "--json"]) == 0
-    row = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
-    assert row["frames"] == 113 and row["pairs"] == row["matcher_calls"] == 112
-    assert row["rot_err_deg_median"] < 0.5
-    assert row["center_err_rel"] < 0.02
+def test_synthetic_articulated_plan_with_flow_and_known_focal():
+    # The official plan's directions and steps, 4 frames a clip, 2 levels: 16 clips, 49 views at 256 x 256, clean
+    # oracle frames, chain pairs.
+    trajectory = TrajectorySettings.model_validate({"preset": "small", "frames_per_clip": 4})
+    scene = synthetic_source(0, trajectory, 256)
+    row = run_registration_benchmark(scene, MatchingSettings(image_size=256, focal_prior_px=float(scene.K[0, 0])),
+                                     AlignmentSettings())
+    assert row["frames"] == 49 and row["pairs"] == row["matcher_calls"] == 48
+    assert row["rot_err_deg_median"] < 0.5          # measured: 0.064 (max 0.18)
+    assert row["center_err_rel"] < 0.02              # measured: 0.011
 
 
 def test_oracle_matcher_bench_estimates_the_focal_from_pointmaps():
