@@ -6,7 +6,12 @@ wrong argument exits with 2 and a message naming it."""
 from __future__ import annotations
 
 import argparse
+import os
 import sys
+
+# A first run creates and migrates Prefect's local database before its temporary server answers, which takes longer
+# than Prefect's 20 s default on a small machine; a user's own setting wins.
+os.environ.setdefault("PREFECT_SERVER_EPHEMERAL_STARTUP_TIMEOUT_SECONDS", "180")
 
 from flows.cli import bench, runs, scenes
 from flows.cli.common import UsageError
