@@ -80,7 +80,8 @@ def test_lift_and_benchmark_deployments_run_to_completion_on_a_server_with_a_pro
         cli("--no-prompt", "deploy", "--name", "lift")
         start("worker", "start", "--pool", pool)
         out = tmp_path / "run"
-        params = {"image": str(photo), "options": {"config": "tiny", "workspace": str(tmp_path / "ws"),
+        quick = ["training.vanilla_iterations=5", "training.distortion_iterations=5"]    # runs, not quality
+        params = {"image": str(photo), "options": {"config": "tiny", "set": quick, "workspace": str(tmp_path / "ws"),
                                                    "out": str(out)}}
         cli("deployment", "run", "lift/lift", "--params", json.dumps(params), "--watch", "--watch-timeout", "600",
             timeout=660)

@@ -34,7 +34,8 @@ class AblationScene:
 
 def ablation_scene(seed: int, trajectory: TrajectorySettings, size: int, distortion: DistortionSettings,
                    holdout: int = 5) -> AblationScene:
-    """Render synthetic scene `seed` along the plan at size x size; see the module docstring."""
+    """Render synthetic scene `seed` along the plan at size x size, every `holdout`-th view held out clean, the others
+    distorted by `distortion`; see the package docstring."""
     from lift_core.generation.oracle import corrupted_view
     from lift_core.synthetic import default_intrinsics, make_scene, render
     from lift_core.trajectory import plan_trajectory
