@@ -81,8 +81,8 @@ def _checkpoint_problem(setting: str, path: str | None, what: str) -> str | None
 
 def unmet_requirements(config: LiftConfig) -> list[str]:
     """Return one line per file or folder the configured backends need and that does not exist, and for a training
-    device this machine lacks, naming the setting to change; empty when everything is in place (the weight-free
-    backends on the CPU need nothing)."""
+    device the machine running it lacks, naming the setting to change; empty when everything is in place (the
+    weight-free backends on the CPU need nothing)."""
     lines = [problem for _, setting, path, what in _checkpoints(config)
              if (problem := _checkpoint_problem(setting, path, what))]
     try:
@@ -102,8 +102,8 @@ def _installed(module: str) -> bool:
 
 
 def backend_report(config: LiftConfig) -> dict[str, dict]:
-    """Return {row: {"ok", "why"}}: which backends, rasterizers and checkpoints of `config` can run on this machine
-    and why not (no model is loaded)."""
+    """Return {row: {"ok", "why"}}: which backends, rasterizers and checkpoints of `config` can run on the machine
+    running it and why not (no model is loaded)."""
     import onnxruntime
 
     cuda = torch.cuda.is_available()

@@ -32,7 +32,7 @@ def trajectory_of(name: str, option: str = "--plan") -> TrajectorySettings:
 
 
 def refuse_unmet(config: LiftConfig) -> None:
-    """Raise UsageError listing the checkpoints and devices `config` needs and this machine lacks."""
+    """Raise UsageError listing the checkpoints and devices `config` needs and the machine running it lacks."""
     from lift_core.pipeline import unmet_requirements
 
     unmet = unmet_requirements(config)
