@@ -30,7 +30,7 @@ from tasks.stages import (
     generate_clip,
     in_workspace,
     ingest_image,
-    match_pairs,
+    match_views,
     read_gaussians,
     train,
 )
@@ -117,7 +117,7 @@ def lift(image: str, options: LiftOptions = LiftOptions()) -> dict:
     inp = log.run("input", ingest_image, ws, str(Path(image).resolve()), digest, config.input)
     clips = generate_clips(log, ws, inp, plan, config)
     mono = log.run("depth", estimate_depth, ws, inp, clips, plan, config)
-    matches = log.run("matching", match_pairs, ws, inp, clips, plan, config)
+    matches = log.run("matching", match_views, ws, inp, clips, plan, config)
     registration = log.run("alignment", align, ws, inp, matches, clips, plan, config)
     calibrated = log.run("calibration", calibrate_depth, ws, inp, mono, registration, config)
     gaussians = log.run("training", train, ws, inp, clips, registration, calibrated, plan, config)

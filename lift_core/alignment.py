@@ -1,5 +1,7 @@
 """Registration from pair pointmaps: shared focal (Weiszfeld), weighted Procrustes with scale, chaining along a spanning
-tree, global alignment in torch, and the merged point cloud (docs/registration.md).
+tree, global alignment in torch, and the merged point cloud (docs/registration.md). Also registration from a
+multi-view matcher's overlapping chunks (`register_chunks`): the chunks are placed one after another by the same
+Procrustes on the views they share, then the same focal step and point cloud.
 
 Conventions: a pair's pointmaps live in its first view's camera frame at the pair's own scale; the world is view 0's
 camera frame (view 0 = identity) at the scale of view 0's first pair. Depth is z-depth at the pointmap resolution.
@@ -16,7 +18,7 @@ import torch
 
 from lift_core.cameras import c2w_to_w2c, intrinsics, make_c2w, pixel_rays, quat_wxyz_to_rotmat, rotmat_to_quat_wxyz
 from lift_core.config import AlignmentSettings
-from lift_core.matching.base import PairPointmaps
+from lift_core.matching.base import PairPointmaps, ViewChunk
 
 
 class AlignmentError(RuntimeError):
@@ -369,6 +371,84 @@ def register(images: np.ndarray, pairs: list[PairPointmaps], settings: Alignment
         log.update(ga_log)
     else:
         depth = depth0
+    valid = depth[depth > 0]
+    voxel = settings.voxel_size * (float(np.median(valid)) if len(valid) else 1.0)
+    points, colours = merge_point_cloud(images, c2w, K, depth, conf, settings.min_conf, voxel)
+    log["points"] = len(points)
+    return Registration(c2w, K, depth, conf, points, colours, log)
+
+
+def place_chunks(chunks: list[ViewChunk], num_views: int, min_conf: float):
+    """Bring every chunk into one world: chunk 0's frame with view 0 at the identity, at chunk 0's scale.
+
+    Each later chunk is mapped by the similarity (weighted Procrustes with scale) that takes its points of the views
+    it shares with the chunks before it onto theirs, weighted by the smaller of the two confidences; a view keeps the
+    pose and points of the first chunk that holds it. Returns (c2w [N, 4, 4], pts [N, h, w, 3] in each view's camera
+    frame at the world's scale, conf [N, h, w], per-chunk log: scale and weighted RMS residual relative to the
+    shared points' median depth)."""
+    first = chunks[0]
+    if 0 not in list(first.frames):
+        raise AlignmentError("view 0 must be in the first chunk: the world is its camera frame")
+    h, w = first.conf.shape[1:]
+    c2w = np.zeros((num_views, 4, 4))
+    pts = np.zeros((num_views, h, w, 3), np.float32)
+    conf = np.zeros((num_views, h, w), np.float32)
+    world_pts: dict[int, np.ndarray] = {}
+    log = []
+    for k, chunk in enumerate(chunks):
+        frames = [int(v) for v in chunk.frames]
+        if k == 0:
+            to_view0 = c2w_to_w2c(chunk.c2w[frames.index(0)])
+            S = (1.0, to_view0[:3, :3], to_view0[:3, 3])
+            log.append({"views": len(frames), "shared": 0, "scale": 1.0, "residual_rel": 0.0})
+        else:
+            shared = [n for n, v in enumerate(frames) if v in world_pts]
+            if not shared:
+                raise AlignmentError(f"chunk {k} (views {frames[0]}..{frames[-1]}) shares no view with the chunks "
+                                     "before it; raise matching.vggt_overlap")
+            a = np.concatenate([_to_world(chunk.c2w[n], chunk.pts[n]).reshape(-1, 3) for n in shared])
+            b = np.concatenate([world_pts[frames[n]].reshape(-1, 3) for n in shared])
+            weight = np.concatenate([np.minimum(chunk.conf[n], conf[frames[n]]).reshape(-1) for n in shared])
+            ok = weight > min_conf
+            if ok.sum() < 3:
+                raise AlignmentError(f"chunk {k} has fewer than 3 confident points on the {len(shared)} views it "
+                                     "shares with the chunks before it; raise matching.vggt_overlap or lower "
+                                     "alignment.min_conf")
+            S = procrustes(a[ok], b[ok], weight[ok])
+            residual = np.linalg.norm(_similarity_apply(S, a[ok]) - b[ok], axis=1)
+            z = np.concatenate([chunk.pts[n][..., 2].reshape(-1) for n in shared])[ok]
+            depth_scale = S[0] * float(np.median(np.abs(z))) or 1.0
+            log.append({"views": len(frames), "shared": len(shared), "scale": float(S[0]),
+                        "residual_rel": float(np.sqrt(np.average(residual ** 2, weights=weight[ok])) / depth_scale)})
+        s_k, R, t = S
+        for n, v in enumerate(frames):
+            if v in world_pts:
+                continue
+            c2w[v] = make_c2w(R @ chunk.c2w[n][:3, :3], s_k * R @ chunk.c2w[n][:3, 3] + t)
+            pts[v] = s_k * chunk.pts[n]
+            conf[v] = chunk.conf[n]
+            world_pts[v] = _to_world(c2w[v], pts[v])
+    missing = sorted(set(range(num_views)) - set(world_pts))
+    if missing:
+        raise AlignmentError(f"views {missing[:8]} are in no chunk")
+    return c2w, pts, conf, log
+
+
+def _to_world(c2w: np.ndarray, pts: np.ndarray) -> np.ndarray:
+    return pts @ c2w[:3, :3].T + c2w[:3, 3]
+
+
+def register_chunks(images: np.ndarray, chunks: list[ViewChunk], settings: AlignmentSettings) -> Registration:
+    """Register all views from a multi-view matcher's chunks (see `place_chunks`); the focal shared by all views is
+    the Weiszfeld estimate over their camera-frame pointmaps, as for pairs, and there is no global alignment (the
+    network has made each chunk consistent)."""
+    N = len(images)
+    c2w, pts, conf, chunk_log = place_chunks(chunks, N, settings.min_conf)
+    h, w = conf.shape[1:]
+    focal = estimate_focal(pts, conf * (conf > settings.min_conf))
+    K = intrinsics(focal, focal, w / 2, h / 2)
+    depth = np.where((pts[..., 2] > 0) & (conf > 0), pts[..., 2], 0.0).astype(np.float32)
+    log: dict = {"focal_px": focal, "pointmap_size": [w, h], "chunks": chunk_log}
     valid = depth[depth > 0]
     voxel = settings.voxel_size * (float(np.median(valid)) if len(valid) else 1.0)
     points, colours = merge_point_cloud(images, c2w, K, depth, conf, settings.min_conf, voxel)

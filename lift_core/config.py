@@ -43,11 +43,14 @@ class InputSettings(Settings):
 class OutputSettings(Settings):
     """What a lift run writes besides the Gaussians: the novel-view video and the depth previews."""
 
-    video_frames: int = Field(default=72, ge=2, le=10000, description="frames of the novel-view video (one loop)")
+    video_frames: int = Field(default=72, ge=2, le=10000, description="frames of the novel-view video (one loop; a video_path has its own)")
     video_fps: int = Field(default=24, ge=1, le=120)
     video_sweep: float = Field(default=0.8, gt=0, le=1.0, description="how far towards each direction's last view "
                                "the video's loop reaches (1 = the clips' ends)")
     depth_previews: int = Field(default=6, ge=0, le=1000, description="views whose depth is written as a PNG preview")
+    video_path: str | None = Field(default=None, description="a camera-path JSON (the trajectory file format, its "
+                                   "clips' frames in file order, or a nerfstudio camera-path export) the video follows "
+                                   "instead of the loop, poses relative to the input view in the plan's units")
 
 
 # --- stage 1: articulated trajectory -----------------------------------------------------------------------------
@@ -81,8 +84,13 @@ class TrajectorySettings(Settings):
     (`trajectory: {preset: official, frames_per_clip: 8}`). Presets are listed in `TRAJECTORY_PRESETS`.
     """
 
-    directions: tuple[DirectionSettings, ...] = Field(min_length=1, max_length=4)
-    frames_per_clip: int = Field(default=16, ge=2, le=128, description="frames per clip, frame 0 being its anchor")
+    directions: tuple[DirectionSettings, ...] = Field(default=(), max_length=4, description="the directions of "
+                                                      "the planned clips (at least one unless `file` is set)")
+    file: str | None = Field(default=None, description="a camera-path JSON of your own clips (docs/conventions.md, "
+                             "'Camera paths'; `lift3d plan --json --poses` writes one) or a nerfstudio camera-path "
+                             "export; replaces the planned directions")
+    frames_per_clip: int = Field(default=16, ge=2, le=128, description="frames per clip, frame 0 being its anchor "
+                                 "(a nerfstudio camera path is cut into clips of this many frames)")
     levels: int = Field(default=2, ge=1, le=4, description="levels of chained clips (paper and published code: 2)")
     skip_backtracking: bool = Field(default=True, description="skip a clip that undoes its parent (left then right)")
 
@@ -104,6 +112,8 @@ class TrajectorySettings(Settings):
         names = [d.name for d in self.directions]
         if len(set(names)) != len(names):
             raise ValueError(f"directions must be distinct, got {names}")
+        if not names and not self.file:
+            raise ValueError("give at least one direction, a preset (official, small, tiny) or a camera-path file")
         return self
 
 
@@ -216,9 +226,11 @@ class GenerationSettings(Settings):
 class MatchingSettings(Settings):
     """Pointmap matching: which backend, on which pair graph, at which pointmap resolution."""
 
-    backend: Literal["flow", "mast3r", "oracle"] = Field(
+    backend: Literal["flow", "mast3r", "vggt", "oracle"] = Field(
         default="flow", description="flow: weight-free optical flow + essential matrix + triangulation; mast3r: the "
-        "paper's matcher (optional install, local checkpoint); oracle: synthetic ground truth (tests)"
+        "paper's matcher (optional install, local checkpoint); vggt: VGGT registers chunks of frames in one forward "
+        "pass each, no pair graph or global alignment (optional install, local checkpoint; docs/registration.md); "
+        "oracle: synthetic ground truth (tests)"
     )
     pairs: str = Field(default="chain", pattern=PAIR_GRAPH_PATTERN,
                        description="pair graph: chain (paper), star (published code), window-K, complete")
@@ -234,13 +246,24 @@ class MatchingSettings(Settings):
     symmetrize: bool = Field(default=False, description="match every pair both ways, (i, j) and (j, i), as dust3r's "
                              "make_pairs(symmetrize=True) and the published code do: twice the matcher calls")
     min_conf: float | None = Field(default=None, description="points at or below this confidence are unusable "
-                                   "(confidence 0), in the matcher's space: mast3r's is the log of its raw "
-                                   "confidence 1 + exp(x), and null means log(3), upstream's min_conf_thr = 3; flow "
-                                   "and oracle give [0, 1], and null means 0")
-    checkpoint: str | None = Field(default=None, description="mast3r: the released .pth or a model folder")
+                                   "(confidence 0), in the matcher's space: mast3r's and vggt's is the log of "
+                                   "their raw confidence 1 + exp(x), and null means log(3), MASt3R's upstream "
+                                   "min_conf_thr = 3; flow and oracle give [0, 1], and null means 0")
+    checkpoint: str | None = Field(default=None, description="mast3r: the released .pth or a model folder; vggt: "
+                                   "VGGT-1B's model.pt, a .safetensors file or a Hugging Face model folder")
+    vggt_chunk: int = Field(default=100, ge=2, le=1000, description="vggt: frames per forward pass (VGGT-1B needs "
+                            "about 21 GB of GPU memory for 100 frames and 41 GB for 200)")
+    vggt_overlap: int = Field(default=16, ge=1, le=999, description="vggt: frames each chunk shares with the one "
+                              "before it; the chunks are aligned on them (Procrustes with scale)")
     allow_pickle: bool = Field(default=False, description="mast3r: allow a checkpoint holding pickled objects beyond "
                                "its model arguments (only for trusted files)")
     device: str = Field(default="cpu", description="torch device of learned matchers")
+
+    @model_validator(mode="after")
+    def _overlap_below_chunk(self) -> "MatchingSettings":
+        if self.vggt_overlap >= self.vggt_chunk:
+            raise ValueError(f"vggt_overlap ({self.vggt_overlap}) must be smaller than vggt_chunk ({self.vggt_chunk})")
+        return self
 
 
 class AlignmentSettings(Settings):

@@ -76,6 +76,18 @@ def video_path(plan: Plan, c2w: np.ndarray, num_frames: int, sweep: float) -> np
     return np.stack(poses)
 
 
+def registered_path(poses: np.ndarray, plan: Plan, c2w: np.ndarray) -> np.ndarray:
+    """Return camera poses [F, 4, 4] given relative to the input view in the plan's units (a user's video path) in
+    the registration's world: translations times the scale that best maps the plan's camera centres onto the
+    registered ones (least squares; both worlds have the input view at the identity)."""
+    planned, registered = plan.c2w[:, :3, 3], c2w[:, :3, 3]
+    denominator = float((planned * planned).sum())
+    scale = float((planned * registered).sum()) / denominator if denominator > 0 else 1.0
+    out = np.array(poses, dtype=np.float64)
+    out[:, :3, 3] *= scale
+    return out
+
+
 def render_path(gaussians: Gaussians, path: np.ndarray, K: np.ndarray, width: int, height: int,
                 background: tuple[float, float, float], on_frame=None) -> np.ndarray:
     """Render the Gaussians along `path` [F, 4, 4] (c2w) with K for width x height; return [F, H, W, 3] uint8."""

@@ -29,16 +29,16 @@ from lift_core.config import (
     TrainingSettings,
 )
 from lift_core.depth import calibrate, make_depth_estimator
-from lift_core.export import frame_intrinsics, render_path, video_path
+from lift_core.export import frame_intrinsics, registered_path, render_path, video_path
 from lift_core.generation import make_generator
 from lift_core.generation.base import FrameGenerator, generate_checked
-from lift_core.matching import make_matcher, pair_graph, run_matcher
-from lift_core.matching.base import PairPointmaps
+from lift_core.matching import frame_chunks, make_matcher, pair_graph, run_matcher, run_multiview_matcher
+from lift_core.matching.base import PairPointmaps, ViewChunk
 from lift_core.splatting.gaussians import Gaussians, from_points
 from lift_core.splatting.losses import LPIPS
 from lift_core.splatting.render import View
 from lift_core.splatting.trainer import Trainer, scene_extent, training_device
-from lift_core.trajectory import Clip, Plan
+from lift_core.trajectory import Clip, Plan, camera_path_poses
 
 
 def input_K(config: LiftConfig) -> np.ndarray:
@@ -63,9 +63,14 @@ def _checkpoints(config: LiftConfig) -> list[tuple[str, str, str | None, str]]:
         what = "a Depth Anything V2 .onnx file" if config.depth.backend == "onnx" else \
             "depth_anything_v2_vit*.pth or a Depth Anything V2 transformers folder"
         needed.append(("checkpoint:depth", "depth.checkpoint", config.depth.checkpoint, what))
-    if config.matching.backend == "mast3r":
+    for name, setting, value in (("camera_path", "trajectory.file", config.trajectory.file),
+                                 ("video_path", "output.video_path", config.output.video_path)):
+        if value:
+            needed.append((name, setting, value, "a camera-path JSON (docs/conventions.md, Camera paths)"))
+    if config.matching.backend in ("mast3r", "vggt"):
         needed.append(("checkpoint:matching", "matching.checkpoint", config.matching.checkpoint,
-                       "a MASt3R checkpoint file or folder"))
+                       "a MASt3R checkpoint file or folder" if config.matching.backend == "mast3r" else
+                       "VGGT-1B's model.pt, a .safetensors file or a model folder"))
     return needed
 
 
@@ -189,14 +194,19 @@ def estimate_depths(views: np.ndarray, settings: DepthSettings,
 # --- stage 2: matching --------------------------------------------------------------------------------------------
 
 def match_views(views: np.ndarray, plan: Plan, settings: MatchingSettings, K: np.ndarray,
-                on_pair: Callable[[int, int], None] | None = None) -> tuple[list[PairPointmaps], dict]:
-    """Return (pointmaps of the pair graph's pairs, facts about the matcher). With `focal_from_input`, the flow
-    matcher takes K's focal as its prior instead of self-calibrating."""
+                on_pair: Callable[[int, int], None] | None = None) -> tuple[list[PairPointmaps] | list[ViewChunk], dict]:
+    """Return (pointmaps of the pair graph's pairs, facts about the matcher); for a multi-view matcher (vggt), its
+    ViewChunks of the views in overlapping chunks instead, `on_pair` then counting chunks. With `focal_from_input`,
+    the flow matcher takes K's focal as its prior instead of self-calibrating."""
     if settings.focal_from_input and settings.focal_prior_px is None:
         settings = settings.model_copy(update={"focal_prior_px": float(K[0, 0])})
     H, W = views.shape[1:3]
     settings = settings.model_copy(update={"image_size": min(settings.image_size, max(H, W))})
     matcher = make_matcher(settings)
+    if settings.backend == "vggt":
+        chunks = frame_chunks(len(views), settings.vggt_chunk, settings.vggt_overlap)
+        result = run_multiview_matcher(matcher, views, chunks, on_chunk=on_pair)
+        return result, {"backend": matcher.name, "weight_free": matcher.weight_free, "pairs": 0, "chunks": len(chunks)}
     pairs = pair_graph(settings.pairs, plan.predecessor, settings.symmetrize)
     done = [0]
 
@@ -289,9 +299,13 @@ def train_gaussians(images: np.ndarray, registration: Registration, depth: np.nd
 def novel_view_video(gaussians: Gaussians, registration: Registration, plan: Plan, config: LiftConfig,
                      on_frame=None) -> tuple[np.ndarray, np.ndarray]:
     """Return (frames [F, H, W, 3] uint8, path [F, 4, 4] OpenCV c2w): the Gaussians rendered at the working resolution
-    along a loop through the views `output.video_sweep` along each first-level clip."""
+    along a loop through the views `output.video_sweep` along each first-level clip, or along the poses of
+    `output.video_path` brought into the registration's scale."""
     W, H = config.input.width, config.input.height
-    path = video_path(plan, registration.c2w, config.output.video_frames, config.output.video_sweep)
+    if config.output.video_path:
+        path = registered_path(camera_path_poses(config.output.video_path), plan, registration.c2w)
+    else:
+        path = video_path(plan, registration.c2w, config.output.video_frames, config.output.video_sweep)
     frames = render_path(gaussians, path, frame_intrinsics(registration, W, H), W, H, config.training.background,
                          on_frame)
     return frames, path

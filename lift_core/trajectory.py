@@ -7,15 +7,21 @@ that undoes its parent (left then right) is skipped when `skip_backtracking` is 
 Views are numbered globally: view 0 is the input view; frame 0 of a clip is its anchor (an existing view), frames
 1..T-1 are new views. Each new view's predecessor is the frame before it on its clip, so the chain pairs of the
 paper's matching stage are exactly the tree's edges: views - 1 of them.
+
+A user's own clips come from a camera-path file (`trajectory.file`, docs/conventions.md "Camera paths"): the same
+tree, read instead of planned, validated and stamped as the planner stamps its clips. `camera_path` writes a plan in
+that format, so a preset can be exported, edited and read back.
 """
 
 from __future__ import annotations
 
+import json
 from dataclasses import dataclass, field
+from pathlib import Path
 
 import numpy as np
 
-from lift_core.cameras import axis_angle_to_rotmat, make_c2w
+from lift_core.cameras import axis_angle_to_rotmat, make_c2w, nerfstudio_to_c2w
 from lift_core.config import OPPOSITE, DirectionSettings, TrajectorySettings
 
 # Unit motion direction in OpenCV camera axes (x right, y down): where the camera goes.
@@ -86,15 +92,18 @@ class Plan:
 
     def summary(self) -> dict:
         """Return the plan's headline counts as a JSON-ready dict."""
+        directions = list(dict.fromkeys(c.direction for c in self.clips if c.level == 1))
+        frames = len(self.clips[0].views)
         return {
             "clips": len(self.clips),
             "views": self.num_views,
             "levels": self.levels,
-            "directions": [d.name for d in self.settings.directions],
+            "directions": directions,
             "chain_pairs": len(self.chain_pairs()),
-            "frames_per_clip": self.settings.frames_per_clip,
+            "frames_per_clip": frames,
             "skip_backtracking": self.settings.skip_backtracking,
-            "paper_formula_L": paper_frame_count(self.settings.frames_per_clip, len(self.settings.directions)),
+            "paper_formula_L": paper_frame_count(frames, len(directions)),
+            "source": self.settings.file or "planned",
         }
 
 
@@ -117,7 +126,10 @@ def direction_motion(direction: DirectionSettings, k: int) -> np.ndarray:
 
 
 def plan_trajectory(settings: TrajectorySettings) -> Plan:
-    """Plan the articulated trajectory tree for `settings`; see `Plan` for conventions."""
+    """Plan the articulated trajectory tree for `settings` (or read it from `settings.file`); see `Plan` for
+    conventions."""
+    if settings.file:
+        return plan_from_camera_path(read_camera_path(settings.file, settings.frames_per_clip), settings)
     T = settings.frames_per_clip
     directions = {d.name: d for d in settings.directions}
     c2w: list[np.ndarray] = [np.eye(4)]
@@ -150,7 +162,169 @@ def plan_trajectory(settings: TrajectorySettings) -> Plan:
                 next_frontier.append(clip)
         frontier = next_frontier
 
+    return Plan(settings, tuple(clips), np.stack(c2w), _stamps(steps), np.array(predecessor), tuple(clip_of_view))
+
+
+def _stamps(steps: list[np.ndarray]) -> np.ndarray:
+    """Signed step counts along (t_i, t_j) -> stamps in [-1, 1], each axis divided by its largest count."""
     steps_arr = np.stack(steps)
     extent = np.abs(steps_arr).max(axis=0)
-    stamps = np.divide(steps_arr, extent, out=np.zeros_like(steps_arr), where=extent > 0)
-    return Plan(settings, tuple(clips), np.stack(c2w), stamps, np.array(predecessor), tuple(clip_of_view))
+    return np.divide(steps_arr, extent, out=np.zeros_like(steps_arr), where=extent > 0)
+
+
+# --- camera-path files -----------------------------------------------------------------------------------------------
+
+CAMERA_PATH_FORMAT = "lift3d-camera-path"
+_POSE_TOL = 1e-5
+
+
+class CameraPathError(ValueError):
+    """A camera-path file is wrong; the message names the file, the clip and the frame, and what to fix."""
+
+
+def camera_path(plan: Plan) -> dict:
+    """Return `plan` as a camera-path document (the format `trajectory.file` reads; docs/conventions.md)."""
+    frame_in_clip = {}
+    for c in plan.clips:
+        for k, v in enumerate(c.views):
+            frame_in_clip.setdefault(v, (c.id, k))
+    clips = []
+    for c in plan.clips:
+        entry = {"id": c.id, "direction": c.direction, "parent": c.parent}
+        if c.parent is not None:
+            entry["anchor_frame"] = frame_in_clip[c.anchor][1]
+        entry["poses"] = [np.round(plan.c2w[v], 12).tolist() for v in c.views]
+        clips.append(entry)
+    return {"format": CAMERA_PATH_FORMAT, "version": 1,
+            "convention": "OpenCV camera-to-world 4x4, relative to the input view (the input view = identity)",
+            "clips": clips}
+
+
+def read_camera_path(path: str | Path, frames_per_clip: int = 16) -> dict:
+    """Return the camera-path document in `path`: this project's format as it is, or a nerfstudio camera-path export
+    (`camera_path`: [{"camera_to_world": 16 numbers, ...}], OpenGL axes) made relative to its first camera (the input
+    view) and cut into chained clips of `frames_per_clip` frames, each anchored on the last frame of the one before."""
+    path = Path(path).expanduser()
+    try:
+        data = json.loads(path.read_text())
+    except FileNotFoundError:
+        raise CameraPathError(f"camera path {path}: no such file; write one with `lift3d plan --json --poses`") from None
+    except json.JSONDecodeError as exc:
+        raise CameraPathError(f"camera path {path}: not JSON ({exc})") from None
+    if isinstance(data, dict) and isinstance(data.get("camera_path"), list):
+        return _from_nerfstudio(data["camera_path"], frames_per_clip, path)
+    if not (isinstance(data, dict) and data.get("format") == CAMERA_PATH_FORMAT and isinstance(data.get("clips"), list)):
+        raise CameraPathError(f"camera path {path}: expected {{\"format\": \"{CAMERA_PATH_FORMAT}\", \"clips\": [...]}} "
+                              "or a nerfstudio camera-path export with \"camera_path\"")
+    return {**data, "source": str(path)}
+
+
+def _from_nerfstudio(cameras: list, frames_per_clip: int, path: Path) -> dict:
+    try:
+        poses = np.stack([nerfstudio_to_c2w(np.asarray(c["camera_to_world"], dtype=np.float64).reshape(4, 4))
+                          for c in cameras])
+    except (KeyError, TypeError, ValueError) as exc:
+        raise CameraPathError(f"camera path {path}: a nerfstudio camera needs \"camera_to_world\" (16 numbers): "
+                              f"{exc}") from None
+    if len(poses) < 2:
+        raise CameraPathError(f"camera path {path}: {len(poses)} camera(s); a path needs at least 2")
+    poses = np.linalg.inv(poses[0]) @ poses
+    clips, start, parent = [], 0, None
+    while start < len(poses) - 1:
+        end = min(start + frames_per_clip, len(poses))
+        clip_id = f"path-{len(clips)}"
+        clips.append({"id": clip_id, "parent": parent, "poses": poses[start:end].tolist()})
+        start, parent = end - 1, clip_id
+    return {"format": CAMERA_PATH_FORMAT, "version": 1, "clips": clips, "source": str(path)}
+
+
+def _motion_direction(rel: np.ndarray) -> str | None:
+    """The direction a clip heads, from its last camera relative to its anchor: the larger of the centre's x and y
+    displacement (image axes), or, for a camera turning in place, of its viewing direction's."""
+    for vector in (rel[:3, 3], rel[:3, 2]):
+        x, y = vector[0], vector[1]
+        if max(abs(x), abs(y)) > 1e-9:
+            return ("right" if x > 0 else "left") if abs(x) >= abs(y) else ("down" if y > 0 else "up")
+    return None
+
+
+def plan_from_camera_path(document: dict, settings: TrajectorySettings) -> Plan:
+    """Return the Plan of a camera-path document (`read_camera_path`): clips in file order, each a parent's frame
+    (or the input view) followed by its new views. Checked: every pose a rigid 4x4 with a unit rotation, each clip's
+    first pose equal to its anchor's, parents before their children, every clip with the same number of frames.
+    Stamps are derived as the planner derives them: frame k of a clip is k steps from its anchor along the clip's
+    direction (given, or the way its last camera moved)."""
+    source = document.get("source", "camera path")
+    c2w: list[np.ndarray] = [np.eye(4)]
+    steps: list[np.ndarray] = [np.zeros(2)]
+    predecessor: list[int] = [-1]
+    clip_of_view: list[str | None] = [None]
+    clips: list[Clip] = []
+    by_id: dict[str, Clip] = {}
+    if not document["clips"]:
+        raise CameraPathError(f"{source}: no clips")
+    for n, entry in enumerate(document["clips"]):
+        clip_id = str(entry.get("id", f"clip-{n}"))
+        where = f"{source}: clip {clip_id!r}"
+        if clip_id in by_id:
+            raise CameraPathError(f"{where}: the id is used twice; give every clip its own id")
+        try:
+            poses = np.asarray(entry["poses"], dtype=np.float64)
+        except (KeyError, TypeError, ValueError):
+            raise CameraPathError(f"{where}: needs \"poses\", a list of 4x4 camera-to-world matrices") from None
+        if poses.ndim != 3 or poses.shape[1:] != (4, 4) or len(poses) < 2:
+            raise CameraPathError(f"{where}: poses have shape {poses.shape}; expected [T >= 2, 4, 4]")
+        if clips and len(poses) != len(clips[0].views):
+            raise CameraPathError(f"{where}: {len(poses)} frames, but clip {clips[0].id!r} has {len(clips[0].views)}; "
+                                  "every clip needs the same number of frames (the generator's clip length)")
+        for k, pose in enumerate(poses):
+            R = pose[:3, :3]
+            if not np.allclose(pose[3], [0, 0, 0, 1], atol=_POSE_TOL) or not np.allclose(R @ R.T, np.eye(3), atol=1e-4) \
+                    or np.linalg.det(R) < 0:
+                raise CameraPathError(f"{where}, frame {k}: not a rigid camera-to-world pose (its rotation must be "
+                                      "orthonormal with determinant +1 and its last row 0 0 0 1)")
+        parent_id = entry.get("parent")
+        if parent_id is None:
+            parent, anchor, level = None, 0, 1
+        else:
+            parent = by_id.get(str(parent_id))
+            if parent is None:
+                raise CameraPathError(f"{where}: parent {parent_id!r} is not a clip listed before it")
+            frame = entry.get("anchor_frame", len(parent.views) - 1)
+            if not (isinstance(frame, int) and 0 <= frame < len(parent.views)):
+                raise CameraPathError(f"{where}: anchor_frame {frame!r} is not a frame of clip {parent.id!r} "
+                                      f"(0..{len(parent.views) - 1})")
+            anchor, level = parent.views[frame], parent.level + 1
+        if not np.allclose(poses[0], c2w[anchor], atol=_POSE_TOL):
+            raise CameraPathError(f"{where}, frame 0: differs from its anchor (view {anchor}) by "
+                                  f"{np.abs(poses[0] - c2w[anchor]).max():.3g}; a clip starts at its anchor's pose")
+        direction = entry.get("direction") or _motion_direction(np.linalg.inv(poses[0]) @ poses[-1])
+        if direction not in _STAMP_AXIS:
+            raise CameraPathError(f"{where}: direction {direction!r}; give one of left, right, up, down (or a clip "
+                                  "that moves)")
+        axis, sign = _STAMP_AXIS[direction]
+        views = [anchor]
+        for k in range(1, len(poses)):
+            c2w.append(poses[k])
+            s = steps[anchor].copy()
+            s[axis] += sign * k
+            steps.append(s)
+            predecessor.append(views[-1])
+            clip_of_view.append(clip_id)
+            views.append(len(c2w) - 1)
+        clip = Clip(clip_id, level, direction, None if parent is None else parent.id, tuple(views))
+        clips.append(clip)
+        by_id[clip_id] = clip
+    return Plan(settings, tuple(clips), np.stack(c2w), _stamps(steps), np.array(predecessor), tuple(clip_of_view))
+
+
+def camera_path_poses(path: str | Path) -> np.ndarray:
+    """Return every pose [F, 4, 4] of a camera-path file (`read_camera_path`) in order, each clip's anchor frame left
+    out after the first clip, for a video to follow."""
+    document = read_camera_path(path, frames_per_clip=10**6)
+    poses = [np.asarray(c.get("poses", []), dtype=np.float64) for c in document["clips"]]
+    frames = [poses[0]] + [p[1:] for p in poses[1:]]
+    out = np.concatenate(frames) if frames else np.zeros((0, 4, 4))
+    if len(out) < 2 or out.shape[1:] != (4, 4):
+        raise CameraPathError(f"{path}: a video path needs at least 2 poses of 4x4")
+    return out

@@ -15,19 +15,20 @@ from lift_core.config import LiftConfig
 from lift_core.export import write_run_folder
 from lift_core.trajectory import Plan
 from tasks.progress import ProgressBar
-from tasks.stages import PERSIST, _read, read_gaussians, read_registration, read_views
+from tasks.stages import PERSIST, _read, file_part, read_gaussians, read_registration, read_views, trajectory_parts
 from tasks.workspace import StageCache, StageRef, Workspace
 
 RENDER = StageCache(stage="video", version="1",
                     parts=lambda p: [p["gaussians"].key, p["registration"].key, p["config"].output,
-                                     p["config"].trajectory, p["config"].training.background])
+                                     file_part(p["config"].output.video_path), *trajectory_parts(p["config"]),
+                                     p["config"].training.background])
 
 
 @task(name="render-video", cache_policy=RENDER, **PERSIST)
 def render_video(ws: Workspace, image: StageRef, gaussians: StageRef, registration: StageRef, plan: Plan,
                  config: LiftConfig) -> StageRef:
-    """Render the canonical Gaussians along a loop through the covered views; store `frames` [F, H, W, 3] uint8
-    and `path` [F, 4, 4] (OpenCV c2w)."""
+    """Render the canonical Gaussians along a loop through the covered views (or `output.video_path`); store
+    `frames` [F, H, W, 3] uint8 and `path` [F, 4, 4] (OpenCV c2w)."""
     key = RENDER.key(locals())
     (g, _), reg = read_gaussians(ws, gaussians), read_registration(ws, registration)
     frames, path = pipeline.novel_view_video(g, reg, plan, config, ProgressBar("video", get_run_logger()))

@@ -15,11 +15,11 @@ import numpy as np
 from prefect import get_run_logger, task
 
 from lift_core import pipeline
-from lift_core.alignment import Registration, register
+from lift_core.alignment import Registration, register, register_chunks
 from lift_core.config import InputSettings, LiftConfig
 from lift_core.generation.frames import VIDEO_SUFFIXES
 from lift_core.images import ImageError, content_digest, fit_to_size, read_input_image
-from lift_core.matching.base import PairPointmaps
+from lift_core.matching.base import PairPointmaps, ViewChunk
 from lift_core.splatting.gaussians import PARAMS, Gaussians
 from lift_core.store import Store
 from lift_core.trajectory import Plan
@@ -45,6 +45,15 @@ def _frames_source_digest(config: LiftConfig, clip_id: str) -> str:
     files = sorted(p for p in folder.iterdir() if p.is_file()) if folder.is_dir() else []
     files += [root / f"{clip_id}{suffix}" for suffix in VIDEO_SUFFIXES if (root / f"{clip_id}{suffix}").is_file()]
     return digest([[p.name, content_digest(p.read_bytes())] for p in files])
+
+
+def file_part(path: str | None) -> str | None:
+    """Content digest of a file a setting names (a camera path), so editing the file re-runs what depends on it."""
+    return content_digest(Path(path).expanduser().read_bytes()) if path else None
+
+
+def trajectory_parts(config: LiftConfig) -> list:
+    return [config.trajectory, file_part(config.trajectory.file)]
 
 
 def _generation_parts(config: LiftConfig, clip_id: str) -> list:
@@ -98,7 +107,8 @@ def ingest_image(ws: Workspace, path: str, digest: str, settings: InputSettings)
 
 # --- stage 1: one clip --------------------------------------------------------------------------------------------
 
-GENERATE = StageCache(stage="clip", version="1", parts=lambda p: [p["anchor"].key, p["clip_id"], p["config"].trajectory,
+GENERATE = StageCache(stage="clip", version="1", parts=lambda p: [p["anchor"].key, p["clip_id"],
+                                                                 *trajectory_parts(p["config"]),
                                                                  *_generation_parts(p["config"], p["clip_id"])])
 
 
@@ -143,30 +153,44 @@ MATCH = StageCache(stage="pointmaps", version="1",
                                     p["config"].generation.fov_x_deg])
 
 
-@task(name="match-pairs", cache_policy=MATCH, tags=["gpu"], **PERSIST)
-def match_pairs(ws: Workspace, image: StageRef, clips: list[StageRef], plan: Plan, config: LiftConfig) -> StageRef:
+PAIR_ARRAYS = ("pts_i", "pts_j_in_i", "conf_i", "conf_j")
+CHUNK_ARRAYS = ("frames", "c2w", "pts", "conf")
+
+
+@task(name="match-views", cache_policy=MATCH, tags=["gpu"], **PERSIST)
+def match_views(ws: Workspace, image: StageRef, clips: list[StageRef], plan: Plan, config: LiftConfig) -> StageRef:
     """Pointmaps of the pair graph (chain: each view with its predecessor); store pairs [P, 2] and the pointmaps
-    pts_i, pts_j_in_i [P, h, w, 3], conf_i, conf_j [P, h, w] float32 (each in the pair's first camera)."""
+    pts_i, pts_j_in_i [P, h, w, 3], conf_i, conf_j [P, h, w] float32 (each in the pair's first camera). A multi-view
+    matcher (vggt) stores its chunks instead, their views one after another: chunk [M] (which chunk), frames [M]
+    (which view), c2w [M, 4, 4] float64 (camera to chunk), pts [M, h, w, 3] (own camera frame), conf [M, h, w]."""
     key = MATCH.key(locals())
     views = read_views(ws, image, clips, plan)
-    pms, facts = pipeline.match_views(views, plan, config.matching, pipeline.input_K(config),
-                                      ProgressBar("matching", get_run_logger()))
+    result, facts = pipeline.match_views(views, plan, config.matching, pipeline.input_K(config),
+                                         ProgressBar("matching", get_run_logger()))
     store, group = ws.store(), ws.group(image.image, "pointmaps", key)
-    store.write_array(group, "pairs", np.array([[p.i, p.j] for p in pms], np.int64))
-    for name in ("pts_i", "pts_j_in_i", "conf_i", "conf_j"):
-        stacked = np.stack([getattr(p, name) for p in pms]).astype(np.float32)
+    if facts.get("chunks"):
+        store.write_array(group, "chunk", np.concatenate([np.full(len(c.frames), k) for k, c in enumerate(result)]))
+        names, convention = CHUNK_ARRAYS, "chunks: c2w camera to the chunk's frame, pts in each view's camera frame"
+    else:
+        store.write_array(group, "pairs", np.array([[p.i, p.j] for p in result], np.int64))
+        names, convention = PAIR_ARRAYS, "OpenCV camera frame of each pair's first view; arbitrary scale per pair"
+    for name in names:
+        stacked = np.concatenate([np.asarray(getattr(c, name)) for c in result]) if facts.get("chunks") else \
+            np.stack([getattr(p, name) for p in result]).astype(np.float32)
         store.write_array(group, name, stacked, chunks=(1,) + stacked.shape[1:])
-    store.mark_complete(group, convention="OpenCV camera frame of each pair's first view; arbitrary scale per pair",
-                        **facts)
+    store.mark_complete(group, convention=convention, **facts)
     return StageRef(stage="pointmaps", key=key, image=image.image, group=group, facts=facts)
 
 
-def read_pairs(ws: Workspace, ref: StageRef) -> list[PairPointmaps]:
+def read_matches(ws: Workspace, ref: StageRef) -> list[PairPointmaps] | list[ViewChunk]:
     store = ws.store()
+    if ref.facts.get("chunks"):
+        chunk = _read(store, ref, "chunk")
+        arrays = {n: _read(store, ref, n) for n in CHUNK_ARRAYS}
+        return [ViewChunk(*(arrays[n][chunk == k] for n in CHUNK_ARRAYS)) for k in range(int(chunk.max()) + 1)]
     pairs = _read(store, ref, "pairs")
-    arrays = {n: _read(store, ref, n) for n in ("pts_i", "pts_j_in_i", "conf_i", "conf_j")}
-    return [PairPointmaps(int(i), int(j), *(arrays[n][k] for n in ("pts_i", "pts_j_in_i", "conf_i", "conf_j")))
-            for k, (i, j) in enumerate(pairs)]
+    arrays = {n: _read(store, ref, n) for n in PAIR_ARRAYS}
+    return [PairPointmaps(int(i), int(j), *(arrays[n][k] for n in PAIR_ARRAYS)) for k, (i, j) in enumerate(pairs)]
 
 
 # --- stage 2b: global alignment -------------------------------------------------------------------------------------
@@ -178,17 +202,20 @@ REGISTRATION_ARRAYS = ("c2w", "K", "depth", "conf", "points", "colours")
 @task(name="align", cache_policy=ALIGN, **PERSIST)
 def align(ws: Workspace, image: StageRef, matches: StageRef, clips: list[StageRef], plan: Plan,
           config: LiftConfig) -> StageRef:
-    """Shared focal, chained poses and global alignment; store c2w [V, 4, 4] float64 (OpenCV, view 0 = identity),
-    K [3, 3] for the pointmap size, coarse depth and conf [V, h, w] float32, points [M, 3] float32, colours [M, 3]."""
+    """Shared focal, chained poses and global alignment (for chunks: the chunks placed on their shared views); store
+    c2w [V, 4, 4] float64 (OpenCV, view 0 = identity), K [3, 3] for the pointmap size, coarse depth and conf
+    [V, h, w] float32, points [M, 3] float32, colours [M, 3]."""
     key = ALIGN.key(locals())
-    views, pairs = read_views(ws, image, clips, plan), read_pairs(ws, matches)
-    registration = register(views, pairs, config.alignment)
+    views, matched = read_views(ws, image, clips, plan), read_matches(ws, matches)
+    registration = (register_chunks if matches.facts.get("chunks") else register)(views, matched, config.alignment)
     store, group = ws.store(), ws.group(image.image, "registration", key)
     for name in REGISTRATION_ARRAYS:
         store.write_array(group, name, getattr(registration, name))
     h, w = registration.depth.shape[1:]
     store.mark_complete(group, pointmap_size=[w, h], log=_jsonable(registration.log), convention="OpenCV c2w, float64; K for pointmap_size")
     facts = {"pointmap_size": [w, h], "points": int(len(registration.points)), "focal_px": float(registration.K[0, 0])}
+    if "chunks" in registration.log:           # a multi-view matcher's chunks: how each was placed
+        facts["chunks"] = _jsonable(registration.log["chunks"])
     return StageRef(stage="registration", key=key, image=image.image, group=group, facts=facts)
 
 
@@ -226,7 +253,7 @@ def calibrate_depth(ws: Workspace, image: StageRef, mono: StageRef, registration
 # --- stage 4: training ------------------------------------------------------------------------------------------------
 
 TRAIN = StageCache(stage="gaussians", version="1",
-                   parts=lambda p: [p["registration"].key, p["calibrated"].key, p["config"].trajectory,
+                   parts=lambda p: [p["registration"].key, p["calibrated"].key, *trajectory_parts(p["config"]),
                                     p["config"].training])
 
 

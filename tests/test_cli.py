@@ -1,4 +1,4 @@
-"""The `lift3d plan` and `lift3d synth` commands: JSON on the last stdout line, files a COLMAP reader accepts."""
+"""The `lift3d plan` (summaries and camera-path files) and `lift3d synth` commands: JSON on the last stdout line, files a COLMAP reader accepts."""
 
 import json
 
@@ -24,6 +24,23 @@ def test_plan_official_json(capsys):
 def test_plan_from_config_file(capsys):
     assert main(["plan", "--config", "cpu-small", "--json"]) == 0
     assert last_json(capsys)["views"] == 16 * 5 + 1
+
+
+def test_plan_poses_round_trip_through_a_file_and_a_hand_edit(capsys, tmp_path):
+    assert main(["plan", "--preset", "official", "--json", "--poses"]) == 0
+    document = last_json(capsys)
+    (tmp_path / "p.json").write_text(json.dumps(document))
+    assert main(["plan", "--file", str(tmp_path / "p.json"), "--json"]) == 0
+    s = last_json(capsys)
+    assert (s["clips"], s["views"], s["chain_pairs"]) == (16, 241, 240) and s["source"] == str(tmp_path / "p.json")
+    document["clips"] = [c for c in document["clips"] if c["id"] != "down/right"]
+    (tmp_path / "edited.json").write_text(json.dumps(document))
+    assert main(["plan", "--file", str(tmp_path / "edited.json"), "--json"]) == 0
+    assert last_json(capsys)["clips"] == 15
+    document["clips"][0]["poses"][2][1][1] = 2.0
+    (tmp_path / "bad.json").write_text(json.dumps(document))
+    assert main(["plan", "--file", str(tmp_path / "bad.json"), "--json"]) == 2
+    assert "clip 'left', frame 2: not a rigid" in capsys.readouterr().err
 
 
 def test_plan_bad_preset_is_an_error_with_choices(capsys):

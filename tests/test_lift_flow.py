@@ -182,3 +182,35 @@ def test_two_images_lifted_at_once_into_one_workspace_both_complete(tmp_path, ph
     inputs = [store.read_array(f"images/{r['image']['digest']}/input/{r['keys']['input']}/image")[0].astype(int)
               for r in reports]
     assert np.abs(inputs[0][:, ::-1] - inputs[1]).mean() < 0.2 * np.abs(inputs[0] - inputs[1]).mean()
+
+
+def test_a_lift_on_a_users_camera_path_registered_by_vggt(first, photo, tmp_path, monkeypatch):
+    """The tiny preset's camera path with one clip removed (trajectory.file), a video along a path of the user's
+    (output.video_path), registered by matching.backend=vggt through the tiny upstream network (tests/upstream.py):
+    everything downstream runs unchanged, the matching stage stores chunks and alignment places them."""
+    from lift_core.config import TrajectorySettings
+    from lift_core.matching import vggt as V
+    from lift_core.trajectory import camera_path, plan_trajectory
+    from tests.upstream import tiny_vggt
+
+    document = camera_path(plan_trajectory(TrajectorySettings.model_validate("tiny")))
+    document["clips"] = [c for c in document["clips"] if c["id"] != "down"]             # 3 clips, 10 views
+    (tmp_path / "clips.json").write_text(json.dumps(document))
+    (tmp_path / "video.json").write_text(json.dumps({**document, "clips": document["clips"][:2]}))   # 7 poses
+    torch.save(tiny_vggt().state_dict(), tmp_path / "model.pt")
+    monkeypatch.setattr(V, "build_model", lambda: tiny_vggt(seed=1))
+    monkeypatch.setattr(V, "TARGET_WIDTH", 224)          # any multiple of 14 runs; 224 keeps the CPU test short
+    report = run_lift(photo, first["ws"], tmp_path / "run", f"trajectory.file={tmp_path / 'clips.json'}",
+                      f"output.video_path={tmp_path / 'video.json'}", "matching.backend=vggt",
+                      "matching.vggt_chunk=8", "matching.vggt_overlap=3", "matching.min_conf=0",
+                      "alignment.min_conf=0", f"matching.checkpoint={tmp_path / 'model.pt'}").result()
+    assert (report["plan"]["clips"], report["plan"]["views"]) == (3, 10)
+    assert report["counts"]["video_frames"] == 7 and report["counts"]["views"] == 10
+    assert report["backends"]["matching"]["backend"] == "vggt"
+    assert report["backends"]["matching"]["weight_free"] is False
+    store = Workspace.open(first["ws"]).store()
+    group = f"images/{report['image']['digest']}/pointmaps/{report['keys']['matches']}"
+    assert np.array_equal(store.read_array(f"{group}/chunk")[0], [0] * 8 + [1] * 5)
+    assert np.array_equal(store.read_array(f"{group}/frames")[0], list(range(8)) + list(range(5, 10)))
+    assert [c["shared"] for c in report["registration"]["chunks"]] == [0, 3]
+    assert len(json.loads((tmp_path / "run" / "transforms.json").read_text())["frames"]) == 10

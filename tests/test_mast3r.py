@@ -14,7 +14,8 @@ from lift_core.alignment import register
 from lift_core.config import AlignmentSettings, MatchingSettings, TrajectorySettings
 from lift_core.evaluation.registration import registration_errors, synthetic_source
 from lift_core.matching import MatchingError, make_matcher, pair_graph, run_matcher
-from lift_core.matching.mast3r import Mast3rMatcher, default_min_conf, map_confidence, model_arguments, prepare_image
+from lift_core.matching.base import default_min_conf, log_confidence
+from lift_core.matching.mast3r import Mast3rMatcher, model_arguments, prepare_image
 from lift_core.matching.oracle import OracleMatcher
 from tests.upstream import import_upstream
 
@@ -109,7 +110,7 @@ def test_confidence_and_mask_follow_upstreams_rule_on_the_same_tensors(checkpoin
     assert np.array_equal(pair.pts_i, output["pred1"]["pts3d"][0].numpy())
     assert np.array_equal(pair.pts_j_in_i, output["pred2"]["pts3d_in_other_view"][0].numpy())
     assert default_min_conf() == pytest.approx(math.log(3.0))
-    assert np.array_equal(map_confidence(np.array([1.0, 3.0, 3.5]), math.log(3.0)),
+    assert np.array_equal(log_confidence(np.array([1.0, 3.0, 3.5]), math.log(3.0)),
                           np.array([0.0, 0.0, math.log(3.5)], np.float32))
 
 

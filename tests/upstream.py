@@ -74,3 +74,32 @@ def import_upstream(name: str):
     finally:
         for key in stand_in:
             sys.modules.pop(key, None)
+
+
+def tiny_vggt(seed: int = 0):
+    """Return a VGGT with random weights built from the upstream package's own classes (`VGGT.forward`, its
+    Aggregator, CameraHead and DPTHead), small enough for a CPU: a 32-wide conv patch embedding, 4 alternating
+    attention blocks, a one-block camera trunk and a 16-feature depth head; no point or track head (as
+    lift_core.matching.vggt.build_model builds VGGT-1B)."""
+    import torch
+
+    VGGT = import_upstream("vggt.models.vggt").VGGT
+    Aggregator = import_upstream("vggt.models.aggregator").Aggregator
+    CameraHead = import_upstream("vggt.heads.camera_head").CameraHead
+    DPTHead = import_upstream("vggt.heads.dpt_head").DPTHead
+
+    class TinyVGGT(VGGT):
+        def __init__(self):
+            torch.nn.Module.__init__(self)
+            self.aggregator = Aggregator(img_size=518, patch_size=14, embed_dim=32, depth=4, num_heads=2,
+                                         patch_embed="conv", cached_layer_indices=(0, 1, 2, 3))
+            self.camera_head = CameraHead(dim_in=64, trunk_depth=1, num_heads=2)
+            self.depth_head = DPTHead(dim_in=64, output_dim=2, activation="exp", conf_activation="expp1",
+                                      features=16, out_channels=[8, 16, 32, 32], intermediate_layer_idx=[0, 1, 2, 3])
+            self.point_head = self.track_head = None
+
+    torch.manual_seed(seed)
+    model = TinyVGGT().eval()
+    with torch.no_grad():           # a field of view near 70 degrees after the head's 4 refinements (not 0: relu)
+        model.camera_head.pose_branch.fc2.bias[7:] += 0.3
+    return model

@@ -11,12 +11,22 @@ from lift_core.config import load_config, validate_settings
 
 
 def cmd_plan(args) -> int:
-    from lift_core.config import MotionCtrlSettings
+    from lift_core.config import MotionCtrlSettings, TrajectorySettings
     from lift_core.generation.motionctrl import motionctrl_rt
-    from lift_core.trajectory import plan_trajectory
+    from lift_core.trajectory import camera_path, plan_trajectory
 
-    plan = plan_trajectory(load_config(args.config).trajectory if args.config else trajectory_of(args.preset,
-                                                                                                  "--preset"))
+    if args.file and args.config:
+        raise UsageError("give --file or --config, not both")
+    if args.file:
+        trajectory = TrajectorySettings(file=args.file)
+    else:
+        trajectory = load_config(args.config).trajectory if args.config else trajectory_of(args.preset, "--preset")
+    plan = plan_trajectory(trajectory)
+    if args.poses:
+        if args.motionctrl_rt:
+            raise UsageError("--poses prints the camera-path file; ask for --motionctrl-rt separately")
+        emit(camera_path(plan), True)
+        return 0
     summary = plan.summary()
     if args.motionctrl_rt:
         if args.speed is not None:
@@ -87,9 +97,12 @@ def cmd_generate(args) -> int:
 
 
 def add_parsers(sub) -> None:
-    p = sub.add_parser("plan", help="print the articulated trajectory plan's summary")
+    p = sub.add_parser("plan", help="print the articulated trajectory plan's summary, or its camera path")
     p.add_argument("--preset", default="official", help="trajectory preset (official, small, tiny)")
     p.add_argument("--config", help="take the trajectory from this config (YAML path or preset name)")
+    p.add_argument("--file", help="a camera-path JSON (or a nerfstudio camera-path export) of your own clips")
+    p.add_argument("--poses", action="store_true", help="print the plan as a camera-path JSON (every clip's 4x4 "
+                   "poses), the format --file and trajectory.file read")
     p.add_argument("--motionctrl-rt", action="store_true", help="add \"rt\": each clip's camera rows [T x 12] as "
                    "the motionctrl generator feeds them to the UNet")
     p.add_argument("--speed", type=float, help="with --motionctrl-rt: MotionCtrl's speed (default: --config's "

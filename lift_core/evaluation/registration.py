@@ -14,10 +14,10 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from lift_core.alignment import procrustes, register
+from lift_core.alignment import procrustes, register, register_chunks
 from lift_core.cameras import rotation_angle_deg, scale_intrinsics
 from lift_core.config import AlignmentSettings, MatchingSettings, RenderSettings, SceneSettings, TrajectorySettings
-from lift_core.matching import make_matcher, pair_graph, run_matcher
+from lift_core.matching import frame_chunks, make_matcher, pair_graph, run_matcher, run_multiview_matcher
 from lift_core.matching.pairs import chain_predecessor
 
 
@@ -110,14 +110,24 @@ def registration_errors(c2w_est: np.ndarray, c2w_gt: np.ndarray) -> dict:
 
 
 def run_registration_benchmark(scene: GroundTruthScene, matching: MatchingSettings, alignment: AlignmentSettings) -> dict:
-    """Match and align `scene`'s frames; return the benchmark row (counts, errors, focal error, seconds)."""
+    """Match and align `scene`'s frames; return the benchmark row (counts, errors, focal error, seconds).
+    `matcher_calls` counts the network's forward passes: pairs for pair matchers, chunks for vggt."""
     matcher = _matcher(matching, scene)
-    pairs = pair_graph(matching.pairs, scene.predecessor, matching.symmetrize)
     calls = []
     start = time.perf_counter()
-    pointmaps = run_matcher(matcher, scene.images, pairs, on_pair=lambda i, j: calls.append((i, j)))
-    t_match = time.perf_counter() - start
-    reg = register(scene.images, pointmaps, alignment)
+    if matching.backend == "vggt":       # one forward pass per chunk, no pairs
+        chunks = frame_chunks(len(scene.images), matching.vggt_chunk, matching.vggt_overlap)
+        matched = run_multiview_matcher(matcher, scene.images, chunks, on_chunk=lambda done, total: calls.append(done))
+        t_match = time.perf_counter() - start
+        reg = register_chunks(scene.images, matched, alignment)
+        graph = {"pairs": 0, "pair_graph": f"chunks of {matching.vggt_chunk}, overlap {matching.vggt_overlap}",
+                 "chunks": len(chunks)}
+    else:
+        pairs = pair_graph(matching.pairs, scene.predecessor, matching.symmetrize)
+        pointmaps = run_matcher(matcher, scene.images, pairs, on_pair=lambda i, j: calls.append((i, j)))
+        t_match = time.perf_counter() - start
+        reg = register(scene.images, pointmaps, alignment)
+        graph = {"pairs": len(pairs), "pair_graph": matching.pairs}
     seconds = time.perf_counter() - start
     H, W = scene.images.shape[1:3]
     h, w = reg.depth.shape[1:]
@@ -125,8 +135,7 @@ def run_registration_benchmark(scene: GroundTruthScene, matching: MatchingSettin
     row = {
         "scene": scene.name,
         "frames": len(scene.images),
-        "pairs": len(pairs),
-        "pair_graph": matching.pairs,
+        **graph,
         "matcher": matcher.name,
         "weight_free": matcher.weight_free,
         "matcher_calls": len(calls),

@@ -1,12 +1,23 @@
-"""Pointmap matchers behind one protocol (`Matcher`) and the pair graphs they are run on."""
+"""Pointmap matchers behind two protocols (`Matcher` for pairs, `MultiViewMatcher` for chunks of frames), the pair
+graphs and the frame chunks they are run on."""
 
-from lift_core.matching.base import Matcher, MatchingError, PairPointmaps, check_images, run_matcher
-from lift_core.matching.pairs import pair_graph
+from lift_core.matching.base import (
+    Matcher,
+    MatchingError,
+    MultiViewMatcher,
+    PairPointmaps,
+    ViewChunk,
+    check_images,
+    run_matcher,
+    run_multiview_matcher,
+)
+from lift_core.matching.pairs import frame_chunks, pair_graph
 
-__all__ = ["Matcher", "MatchingError", "PairPointmaps", "check_images", "make_matcher", "pair_graph", "run_matcher"]
+__all__ = ["Matcher", "MatchingError", "MultiViewMatcher", "PairPointmaps", "ViewChunk", "check_images",
+           "frame_chunks", "make_matcher", "pair_graph", "run_matcher", "run_multiview_matcher"]
 
 
-def make_matcher(settings) -> Matcher:
+def make_matcher(settings) -> Matcher | MultiViewMatcher:
     """Return the matcher named by `settings.backend` (MatchingSettings). The oracle is built by callers that hold
     the ground truth."""
     if settings.backend == "flow":
@@ -18,4 +29,8 @@ def make_matcher(settings) -> Matcher:
         from lift_core.matching.mast3r import Mast3rMatcher
 
         return Mast3rMatcher(settings)
+    if settings.backend == "vggt":
+        from lift_core.matching.vggt import VggtMatcher
+
+        return VggtMatcher(settings)
     raise MatchingError(f"matching.backend {settings.backend!r} needs ground truth; build OracleMatcher directly")

@@ -30,25 +30,20 @@ from pathlib import Path
 import numpy as np
 
 from lift_core.config import MatchingSettings
-from lift_core.matching.base import MatchingError, PairPointmaps
+from lift_core.matching.base import (
+    MatchingError,
+    PairPointmaps,
+    default_min_conf,
+    log_confidence,
+    pointmap_grid,
+    sample_on_grid,
+)
 
 INSTALL_HINT = ("MASt3R is not installed: pip install --no-deps instantsplat==1.17.6 einops roma scipy huggingface_hub "
                 "(naver's mast3r and dust3r, CC BY-NC-SA 4.0; docs/registration.md), then set matching.checkpoint to "
                 "MASt3R_ViTLarge_BaseDecoder_512_catmlpdpt_metric.pth or a model folder")
-MIN_CONF_RAW = 3.0          # upstream's min_conf_thr on the raw confidence (dust3r / mast3r demos, LiftImage3D)
 PATCH = 16
 _MODEL_CLASS = "AsymmetricMASt3R"
-
-
-def default_min_conf() -> float:
-    """Return the confidence threshold in this matcher's space (log of the raw value) equal to upstream's 3."""
-    return math.log(MIN_CONF_RAW)
-
-
-def map_confidence(raw: np.ndarray, min_conf: float) -> np.ndarray:
-    """Return MASt3R's raw confidence (1 + exp(x)) as log(raw), 0 where that is at or below `min_conf`."""
-    conf = np.log(np.maximum(raw, 1.0)).astype(np.float32)
-    return np.where(conf > min_conf, conf, 0.0).astype(np.float32)
 
 
 # --- loading -----------------------------------------------------------------------------------------------------
@@ -143,21 +138,6 @@ def prepare_image(image: np.ndarray, size: int, index: int) -> tuple[dict, tuple
     return view, (W / W1, H / H1), (int(round(box[0])), int(round(box[1])))
 
 
-def sample_on_grid(values: np.ndarray, scale: tuple[float, float], corner: tuple[int, int], image_hw: tuple[int, int],
-                   grid_wh: tuple[int, int]) -> tuple[np.ndarray, np.ndarray]:
-    """Return (the network's map `values` [h, w, ...] sampled (nearest) at the centres of a grid_wh pointmap grid over
-    the whole image, [gh, gw, ...]; inside [gh, gw] bool: the grid pixels that fall in the network's crop)."""
-    H, W = image_hw
-    gw, gh = grid_wh
-    h, w = values.shape[:2]
-    x = (np.arange(gw) + 0.5) * W / gw * scale[0] - 0.5 - corner[0]      # network pixel coordinates
-    y = (np.arange(gh) + 0.5) * H / gh * scale[1] - 0.5 - corner[1]
-    col, row = np.floor(x + 0.5).astype(int), np.floor(y + 0.5).astype(int)
-    inside = ((row >= 0) & (row < h))[:, None] & ((col >= 0) & (col < w))[None, :]
-    sampled = values[np.clip(row, 0, h - 1)][:, np.clip(col, 0, w - 1)]
-    return sampled, inside
-
-
 class Mast3rMatcher:
     name = "mast3r"
     weight_free = False
@@ -179,8 +159,7 @@ class Mast3rMatcher:
         from dust3r.inference import inference
 
         H, W = images.shape[1:3]
-        s = self.pointmap_size / max(H, W)
-        grid = (max(1, round(W * s)), max(1, round(H * s)))
+        grid = pointmap_grid((H, W), self.pointmap_size)
         prepared = {v: prepare_image(images[v], self.image_size, v) for v in sorted({v for p in pairs for v in p})}
         out = []
         for i, j in pairs:
@@ -190,7 +169,7 @@ class Mast3rMatcher:
             for view, pred, key in ((i, result["pred1"], "pts3d"), (j, result["pred2"], "pts3d_in_other_view")):
                 _, scale, corner = prepared[view]
                 pts, inside = sample_on_grid(pred[key][0].numpy(), scale, corner, (H, W), grid)
-                conf, _ = sample_on_grid(map_confidence(pred["conf"][0].numpy(), self.min_conf), scale, corner,
+                conf, _ = sample_on_grid(log_confidence(pred["conf"][0].numpy(), self.min_conf), scale, corner,
                                          (H, W), grid)
                 maps.append((np.where(inside[..., None], pts, 0.0).astype(np.float32),
                              np.where(inside, conf, 0.0).astype(np.float32)))

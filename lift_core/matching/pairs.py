@@ -1,4 +1,5 @@
-"""Pair graphs named by a short string, parsed here and nowhere else (as in DUSt3R's scene graphs).
+"""Pair graphs named by a short string, parsed here and nowhere else (as in DUSt3R's scene graphs), and the
+overlapping frame chunks a multi-view matcher is run on.
 
 - `chain`: each view with its predecessor on its trajectory (the paper): views - 1 pairs.
 - `star`: every view with the input view 0 (what the published LiftImage3D code does).
@@ -50,3 +51,18 @@ def _graph(name: str, predecessor: np.ndarray) -> list[tuple[int, int]]:
             pairs.append((ancestor, v))
             ancestor, hops = int(predecessor[ancestor]), hops + 1
     return sorted(pairs)
+
+
+def frame_chunks(num_views: int, size: int, overlap: int) -> list[list[int]]:
+    """Return overlapping chunks of view indices for a multi-view matcher: runs of `size` consecutive views, each
+    starting `overlap` views before the previous one ends (its first `overlap` views are the previous chunk's last),
+    the last chunk shortened to end at the last view. One chunk when all views fit."""
+    if size < 2 or not 1 <= overlap < size:
+        raise ValueError(f"chunks of {size} views overlapping by {overlap}: need size >= 2 and 1 <= overlap < size")
+    chunks, start = [], 0
+    while True:
+        end = min(start + size, num_views)
+        chunks.append(list(range(start, end)))
+        if end == num_views:
+            return chunks
+        start = end - overlap
