@@ -377,8 +377,11 @@ class TrainingSettings(Settings):
     checkpoint_every: int = Field(default=500, ge=1)
     seed: int = Field(default=0, ge=0)
     device: Literal["auto", "cpu", "cuda"] = Field(
-        default="auto", description="where training runs: cpu (the torch tile rasterizer) or cuda (gsplat, the "
+        default="auto", description="where training runs: cpu (a CPU tile rasterizer, `rasterizer`) or cuda (gsplat, the "
         "`cuda` extra); auto: cuda when torch sees a GPU and gsplat imports, else cpu")
+    rasterizer: Literal["auto", "native", "torch"] = Field(
+        default="auto", description="the CPU rasterizer: native (compiled compositing, needs numba), torch (pure "
+        "torch); auto: native when numba imports, else torch. On CUDA gsplat is used")
     use_distortion_field: bool = Field(default=True, description="ablation: False trains vanilla 3DGS throughout")
     use_l_distort: bool = Field(default=True, description="ablation: False drops L_distort")
     one_axis_stamp: bool = Field(default=False, description="ablation: stamps collapse to one axis (t_i = frame "

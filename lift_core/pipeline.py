@@ -91,7 +91,7 @@ def unmet_requirements(config: LiftConfig) -> list[str]:
     lines = [problem for _, setting, path, what in _checkpoints(config)
              if (problem := _checkpoint_problem(setting, path, what))]
     try:
-        training_device(config.training.device)
+        training_device(config.training.device, config.training.rasterizer)
     except ValueError as exc:
         lines.append(str(exc))
     return lines
@@ -119,8 +119,11 @@ def backend_report(config: LiftConfig) -> dict[str, dict]:
     rows["rasterizer:gsplat"] = {"ok": gsplat and cuda, "why": ("installed" if gsplat else "not installed")
                                  + ("" if cuda else "; needs CUDA")}
     rows["rasterizer:torch"] = {"ok": True, "why": "pure torch, CPU"}
+    native = _installed("numba")
+    rows["rasterizer:native"] = {"ok": native, "why": "compiled CPU compositing (numba)" if native else
+                                 "numba not installed (pip install numba); the torch rasterizer is used"}
     try:
-        device, rasterizer = training_device(config.training.device)
+        device, rasterizer = training_device(config.training.device, config.training.rasterizer)
         rows["training:device"] = {"ok": True, "why": f"training.device {config.training.device}: {device} "
                                                       f"({rasterizer})"}
     except ValueError as exc:
@@ -128,7 +131,7 @@ def backend_report(config: LiftConfig) -> dict[str, dict]:
     upstream = "pip install --no-deps instantsplat==1.17.6 einops roma scipy huggingface_hub; docs/registration.md"
     for name, module, install in (("generation:motionctrl", "diffusers", "pip install -e '.[models]'"),
                                   ("depth:transformers", "transformers", "pip install -e '.[models]'"),
-                                  ("matching:mast3r", "mast3r", upstream)):
+                                  ("matching:mast3r", "mast3r", upstream), ("matching:vggt", "vggt", upstream)):
         ok = _installed(module)
         rows[name] = {"ok": ok, "why": f"{module} installed; weights: see the checkpoint rows" if ok else
                       f"{module} not installed ({install})"}

@@ -24,7 +24,7 @@ def build_report(image: dict, config: LiftConfig, plan: dict, stages: list[dict]
         "matching": {"backend": refs["matches"].facts["backend"],
                      "weight_free": bool(refs["matches"].facts["weight_free"])},
         "calibration": {"backend": config.depth.calibration, "weight_free": True},
-        "rasterizer": {"backend": "torch (CPU tiles)", "weight_free": True},
+        "rasterizer": {"backend": training_log.get("rasterizer", "torch"), "weight_free": True},
     }
     for name, paper in PAPER_BACKENDS.items():
         row = backends[name]

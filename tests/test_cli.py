@@ -91,7 +91,8 @@ def test_doctor_reports_backends_and_missing_checkpoints(tmp_path, capsys):
 
     if not torch.cuda.is_available():
         assert rows["rasterizer:gsplat"]["ok"] is False and "needs CUDA" in rows["rasterizer:gsplat"]["why"]
-        assert rows["training:device"] == {"ok": True, "why": "training.device auto: cpu (torch)"}
+        assert rows["training:device"] == {"ok": True, "why": "training.device auto: cpu (native)"}
+        assert rows["rasterizer:native"]["ok"] is True
         config.write_text("training: {device: cuda}\n")
         assert main(["doctor", "--config", str(config), "--json"]) == 0
         row = last_json(capsys)["backends"]["training:device"]

@@ -60,8 +60,8 @@ def test_first_run_executes_every_stage_and_writes_the_outputs(first):
     assert len(list((out / "depth").glob("*.png"))) == 2
     md = (out / "report.md").read_text()
     if not torch.cuda.is_available():
-        assert (report["training"]["device"], report["training"]["rasterizer"]) == ("cpu", "torch")
-        assert "Trained on cpu with the torch rasterizer." in md
+        assert (report["training"]["device"], report["training"]["rasterizer"]) == ("cpu", "native")
+        assert "Trained on cpu with the native rasterizer." in md
     for backend in ("warp", "prior", "flow"):
         assert f"| {backend} | **yes: not the paper's model** |" in md
     assert json.loads((out / "report.json").read_text())["keys"] == report["keys"]

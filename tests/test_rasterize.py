@@ -127,10 +127,15 @@ def test_bench_raster_prints_the_agreed_keys(capsys):
 
     from flows.cli import main
 
-    assert main(["bench", "raster", "--n", "200", "--size", "32", "--repeats", "1", "--json"]) == 0
+    assert main(["bench", "raster", "--backend", "all", "--n", "200", "--size", "32", "--repeats", "1",
+                 "--json"]) == 0
     row = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
-    assert {"n", "size", "backend", "seconds", "fwd_seconds", "bwd_seconds"} <= set(row)
-    assert row["n"] == 200 and row["backend"] == "torch" and row["seconds"] > 0
+    assert row["n"] == 200 and row["size"] == 32 and set(row["backends"]) >= {"native", "torch"}
+    for timing in row["backends"].values():
+        assert set(timing) == {"seconds", "fwd_seconds", "bwd_seconds"} and timing["seconds"] > 0
+    assert main(["bench", "raster", "--backend", "torch", "--n", "200", "--size", "32", "--repeats", "1",
+                 "--json"]) == 0
+    assert list(json.loads(capsys.readouterr().out.strip().splitlines()[-1])["backends"]) == ["torch"]
 
 
 def test_gsplat_adapter_maps_gsplat_outputs_onto_the_shared_convention(monkeypatch):

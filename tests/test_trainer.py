@@ -215,7 +215,11 @@ def test_a_given_field_replaces_the_learned_one_and_a_parameterless_one_trains()
 
 
 def test_the_training_device_picks_the_rasterizer_and_names_the_fix_for_a_missing_gpu():
-    assert training_device("cpu") == (torch.device("cpu"), "torch")
+    from lift_core.splatting import native
+
+    cpu = "native" if native.available() else "torch"
+    assert training_device("cpu") == (torch.device("cpu"), cpu)
+    assert training_device("cpu", "torch") == (torch.device("cpu"), "torch")
     try:
         import gsplat  # noqa: F401
         gsplat_ok = True
@@ -223,7 +227,7 @@ def test_the_training_device_picks_the_rasterizer_and_names_the_fix_for_a_missin
         gsplat_ok = False
     auto = training_device("auto")
     assert auto == ((torch.device("cuda"), "gsplat") if torch.cuda.is_available() and gsplat_ok
-                    else (torch.device("cpu"), "torch"))
+                    else (torch.device("cpu"), cpu))
     if not torch.cuda.is_available():
         with pytest.raises(ValueError, match="no CUDA GPU; set training.device to cpu or auto"):
             training_device("cuda")
@@ -233,7 +237,8 @@ def test_the_training_device_picks_the_rasterizer_and_names_the_fix_for_a_missin
 
 def test_the_log_says_where_training_ran_and_the_model_comes_back_on_the_cpu():
     gaussians, view = tiny_problem()
-    settings = SETTINGS.model_copy(update={"vanilla_iterations": 2, "distortion_iterations": 2, "device": "cpu"})
+    settings = SETTINGS.model_copy(update={"vanilla_iterations": 2, "distortion_iterations": 2, "device": "cpu",
+                                           "rasterizer": "torch"})
     result, log = Trainer(gaussians, [view], settings, 4.0).train()
     assert (log["device"], log["rasterizer"]) == ("cpu", "torch") and result.means.device.type == "cpu"
 

@@ -60,11 +60,14 @@ def cmd_bench_calibration(args) -> int:
 
 
 def cmd_bench_raster(args) -> int:
-    from lift_core.splatting.benchmark import raster_benchmark
+    from lift_core.splatting import native
+    from lift_core.splatting.benchmark import raster_benchmarks
 
     if args.n < 1 or args.size < 8:
         raise UsageError("--n must be >= 1 and --size >= 8")
-    emit(raster_benchmark(args.n, args.size, args.backend, args.repeats), args.json)
+    if args.backend == "native" and not native.available():
+        raise UsageError("--backend native needs numba: pip install numba")
+    emit(raster_benchmarks(args.n, args.size, args.backend, args.repeats), args.json)
     return 0
 
 
@@ -148,10 +151,11 @@ def add_parsers(sub) -> None:
     p.add_argument("--json", action="store_true")
     p.set_defaults(func=cmd_bench_registration)
 
-    p = bench.add_parser("raster", help="rasterizer forward + backward time on the standard random scene")
+    p = bench.add_parser("raster", help="rasterizer forward + backward times on the standard random scene")
     p.add_argument("--n", type=int, default=10000, help="number of Gaussians")
     p.add_argument("--size", type=int, default=128, help="square image size")
-    p.add_argument("--backend", choices=["torch", "dense"], default="torch")
+    p.add_argument("--backend", choices=["all", "native", "torch", "dense"], default="all",
+                   help="one rasterizer, or all of those available here (native, torch, gsplat with a GPU)")
     p.add_argument("--repeats", type=int, default=5)
     p.add_argument("--json", action="store_true")
     p.set_defaults(func=cmd_bench_raster)

@@ -29,11 +29,31 @@ def benchmark_scene(n: int, size: int, seed: int = 0):
     return [means, quats, scales, opacities, colors], torch.eye(4), K, target
 
 
+def benchmark_backends() -> list[str]:
+    """The rasterizers `--backend all` times: native (when numba imports), torch, and gsplat with a CUDA GPU (the
+    dense reference is left out: its memory grows with Gaussians x pixels)."""
+    from lift_core.splatting import native
+
+    return (["native"] if native.available() else []) + ["torch"] + (["gsplat"] if torch.cuda.is_available() else [])
+
+
+def raster_benchmarks(n: int, size: int, backend: str = "all", repeats: int = 5, seed: int = 0) -> dict:
+    """Return {"n", "size", "threads", "repeats", "backends": {name: {"seconds", "fwd_seconds", "bwd_seconds"}}}
+    for `backend` or, with "all", every backend of `benchmark_backends`, measured one after another in this run."""
+    names = benchmark_backends() if backend == "all" else [backend]
+    rows = {name: raster_benchmark(n, size, name, repeats, seed) for name in names}
+    return {"n": n, "size": size, "threads": torch.get_num_threads(), "repeats": repeats,
+            "backends": {name: {k: row[k] for k in ("seconds", "fwd_seconds", "bwd_seconds")}
+                         for name, row in rows.items()}}
+
+
 def raster_benchmark(n: int, size: int, backend: str = "torch", repeats: int = 5, seed: int = 0) -> dict:
     """Return median forward, backward and total seconds over `repeats` (after one warm-up)."""
     params, viewmat, K, target = benchmark_scene(n, size, seed)
+    device = "cuda" if backend == "gsplat" else "cpu"
+    params, viewmat, K, target = [p.to(device) for p in params], viewmat.to(device), K.to(device), target.to(device)
     params = [p.requires_grad_(True) for p in params]
-    background = torch.ones(3)
+    background = torch.ones(3, device=device)
     fwd, bwd = [], []
     for rep in range(repeats + 1):
         for p in params:
@@ -43,6 +63,8 @@ def raster_benchmark(n: int, size: int, backend: str = "torch", repeats: int = 5
         t1 = time.perf_counter()
         loss = ((out.rgb - target) ** 2).mean() + 1e-3 * out.depth.mean()
         loss.backward()
+        if device == "cuda":
+            torch.cuda.synchronize()
         t2 = time.perf_counter()
         if rep > 0:
             fwd.append(t1 - t0)

@@ -1,5 +1,6 @@
-"""Gaussian rasterization with gsplat's conventions: one entry point, a pure-torch tile rasterizer for the CPU and a
-brute-force dense reference that the tests hold it against.
+"""Gaussian rasterization with gsplat's conventions: one entry point, CPU tile rasterizers (`native`: compiled
+compositing, lift_core/splatting/native.py; `torch`: pure torch), gsplat on CUDA, and a brute-force dense reference
+that the tests hold them against.
 
 Conventions (as gsplat's `rasterization`): means [N, 3] world, quats [N, 4] (w, x, y, z, need not be unit), scales
 [N, 3] linear, opacities [N] in (0, 1), colors [N, 3], viewmat [4, 4] world-to-camera with OpenCV axes, K [3, 3], pixel
@@ -12,6 +13,7 @@ z-depth (sum of z * weight / alpha). Gradients come from autograd.
 
 from __future__ import annotations
 
+import warnings
 from dataclasses import dataclass
 
 import torch
@@ -174,26 +176,28 @@ def _tile_batches(per_tile: torch.Tensor, pixels: int, max_elements: int):
         i = j
 
 
-def rasterize_tiles(means, quats, scales, opacities, colors, viewmat, K, width: int, height: int,
-                    background=None, settings: RasterSettings | None = None) -> RenderOutput:
-    """CPU tile rasterizer: Gaussians binned to the tiles their 3-sigma box touches, sorted by depth per tile, tiles
-    evaluated in batches padded to their longest list (memory bounded by `settings.max_elements`)."""
-    settings = settings or RasterSettings()
-    background = torch.zeros(3, dtype=means.dtype) if background is None else background
-    ts = settings.tile_size
-    proj = project(means, quats, scales, opacities, viewmat, K, width, height)
+def tile_ranges(proj: Projected, width: int, height: int, ts: int):
+    """Return (vis [G] the Gaussians that can reach alpha 1/255 on screen, their tile ranges x0, x1, y0, y1 [G]
+    (inclusive), tiles_x, tiles_y)."""
     tiles_x, tiles_y = (width + ts - 1) // ts, (height + ts - 1) // ts
-    # --- binning (no gradients needed) ---
     with torch.no_grad():
         # Bin by where alpha can reach 1/255 at all: sqrt(2 ln(255 opacity)) sigmas (< 3 for opacity < 0.35), a
         # conservative bound since radii >= 3 sigma; Gaussians that can never reach 1/255 are dropped.
         reach = torch.sqrt(2.0 * torch.log((255.0 * proj.opacities.detach()).clamp(min=1.0))) / 3.0
         vis = torch.nonzero((proj.radii > 0) & (reach > 0))[:, 0]
-        m2d, r = proj.means2d[vis], proj.radii[vis].to(means.dtype) * reach[vis].clamp(max=1.0)
+        m2d, r = proj.means2d.detach()[vis], proj.radii[vis].to(proj.means2d.dtype) * reach[vis].clamp(max=1.0)
         x0 = ((m2d[:, 0] - r) / ts).floor().clamp(0, tiles_x - 1).long()
         x1 = ((m2d[:, 0] + r) / ts).floor().clamp(0, tiles_x - 1).long()
         y0 = ((m2d[:, 1] - r) / ts).floor().clamp(0, tiles_y - 1).long()
         y1 = ((m2d[:, 1] + r) / ts).floor().clamp(0, tiles_y - 1).long()
+    return vis, x0, x1, y0, y1, tiles_x, tiles_y
+
+
+def bin_tiles(proj: Projected, width: int, height: int, ts: int):
+    """Return (gauss [M], offsets [T], per_tile [T], tiles_x, tiles_y): every (tile, Gaussian) pair whose reach touches
+    the tile, sorted by tile and then depth; tile t's list is gauss[offsets[t]:offsets[t] + per_tile[t]]."""
+    vis, x0, x1, y0, y1, tiles_x, tiles_y = tile_ranges(proj, width, height, ts)
+    with torch.no_grad():
         nx, ny = x1 - x0 + 1, y1 - y0 + 1
         counts = nx * ny
         gauss = torch.repeat_interleave(vis, counts)
@@ -204,11 +208,23 @@ def rasterize_tiles(means, quats, scales, opacities, colors, viewmat, K, width: 
         ty = torch.repeat_interleave(y0, counts) + local // nx_rep
         tile = ty * tiles_x + tx
         # sort by tile, then depth: depth rank within [0, 1) added to the tile id keeps one sort
-        depth_rank = torch.argsort(torch.argsort(proj.depths[gauss])).to(torch.float64) / max(len(gauss), 1)
+        depth_rank = torch.argsort(torch.argsort(proj.depths.detach()[gauss])).to(torch.float64) / max(len(gauss), 1)
         order = torch.argsort(tile.to(torch.float64) + depth_rank)
         tile, gauss = tile[order], gauss[order]
         per_tile = torch.bincount(tile, minlength=tiles_x * tiles_y)
         offsets = torch.cumsum(per_tile, 0) - per_tile
+    return gauss, offsets, per_tile, tiles_x, tiles_y
+
+
+def rasterize_tiles(means, quats, scales, opacities, colors, viewmat, K, width: int, height: int,
+                    background=None, settings: RasterSettings | None = None) -> RenderOutput:
+    """CPU tile rasterizer: Gaussians binned to the tiles their 3-sigma box touches, sorted by depth per tile, tiles
+    evaluated in batches padded to their longest list (memory bounded by `settings.max_elements`)."""
+    settings = settings or RasterSettings()
+    background = torch.zeros(3, dtype=means.dtype) if background is None else background
+    ts = settings.tile_size
+    proj = project(means, quats, scales, opacities, viewmat, K, width, height)
+    gauss, offsets, per_tile, tiles_x, tiles_y = bin_tiles(proj, width, height, ts)
     py, px = torch.meshgrid(torch.arange(ts, dtype=means.dtype), torch.arange(ts, dtype=means.dtype), indexing="ij")
     local_pix = torch.stack([px, py], -1).reshape(-1, 2) + 0.5
     tile_ids = torch.arange(tiles_x * tiles_y)
@@ -261,6 +277,45 @@ def rasterize_tiles(means, quats, scales, opacities, colors, viewmat, K, width: 
     return RenderOutput(untile(rgb), untile(acc), untile(depth), proj)
 
 
+def rasterize_native(means, quats, scales, opacities, colors, viewmat, K, width: int, height: int,
+                     background=None, settings: RasterSettings | None = None) -> RenderOutput:
+    """The tile rasterizer with compiled compositing and gradients (lift_core.splatting.native; needs numba)."""
+    from lift_core.splatting import native
+
+    ts = (settings or RasterSettings()).tile_size
+    background = torch.zeros(3, dtype=means.dtype) if background is None else background
+    proj = project(means, quats, scales, opacities, viewmat, K, width, height)
+    vis, x0, x1, y0, y1, tiles_x, tiles_y = tile_ranges(proj, width, height, ts)
+    bins = native.bin_tiles(vis, x0, x1, y0, y1, proj.depths.detach()[vis], tiles_x, tiles_y)
+    premult, acc, depth_sum = native.composite(proj, colors, bins, width, height, ts, tiles_x)
+    rgb = premult + (1.0 - acc)[..., None] * background
+    depth = torch.where(acc > 0, depth_sum / acc.clamp_min(1e-10), torch.zeros_like(depth_sum))
+    return RenderOutput(rgb, acc, depth, proj)
+
+
+def resolve_backend(name: str) -> str:
+    """Return the CPU rasterizer `name` ("auto", "native", "torch") stands for: auto is native when numba imports,
+    else torch (with one warning); native without numba is an error naming the fix."""
+    from lift_core.splatting import native
+
+    if name == "native" and not native.available():
+        raise RuntimeError("training.rasterizer is 'native' but numba is not installed: pip install numba, or set "
+                           "training.rasterizer to auto or torch")
+    if name == "auto":
+        if native.available():
+            return "native"
+        global _WARNED
+        if not _WARNED:
+            warnings.warn("numba is not installed: the CPU rasterizer falls back to the slower torch backend "
+                          "(pip install numba)", stacklevel=2)
+            _WARNED = True
+        return "torch"
+    return name
+
+
+_WARNED = False
+
+
 def rasterize_gsplat(means, quats, scales, opacities, colors, viewmat, K, width: int, height: int,
                      background=None) -> RenderOutput:
     """The same rendering by gsplat's CUDA `rasterization` (the `cuda` extra, gsplat 1.5.3; tensors on a CUDA device).
@@ -289,13 +344,17 @@ def rasterize_gsplat(means, quats, scales, opacities, colors, viewmat, K, width:
 
 
 def rasterize(means, quats, scales, opacities, colors, viewmat, K, width: int, height: int, background=None,
-              backend: str = "torch", settings: RasterSettings | None = None) -> RenderOutput:
-    """Render Gaussians (see module docstring); backend "torch" (CPU tiles), "gsplat" (CUDA) or "dense"
-    (reference)."""
+              backend: str = "auto", settings: RasterSettings | None = None) -> RenderOutput:
+    """Render Gaussians (see module docstring); backend "native" (compiled CPU tiles), "torch" (CPU tiles), "auto"
+    (native when numba imports, else torch), "gsplat" (CUDA) or "dense" (reference)."""
+    if backend == "auto":
+        backend = "gsplat" if means.is_cuda else resolve_backend(backend)
+    if backend == "native":
+        return rasterize_native(means, quats, scales, opacities, colors, viewmat, K, width, height, background, settings)
     if backend == "gsplat":
         return rasterize_gsplat(means, quats, scales, opacities, colors, viewmat, K, width, height, background)
     if backend == "dense":
         return rasterize_dense(means, quats, scales, opacities, colors, viewmat, K, width, height, background)
     if backend == "torch":
         return rasterize_tiles(means, quats, scales, opacities, colors, viewmat, K, width, height, background, settings)
-    raise ValueError(f"unknown rasterizer backend {backend!r}; allowed: torch, gsplat, dense")
+    raise ValueError(f"unknown rasterizer backend {backend!r}; allowed: native, torch, gsplat, dense")

@@ -29,10 +29,11 @@ class View:
 
 
 def render_pose(g: Gaussians, w2c: torch.Tensor, K, width: int, height: int, background: torch.Tensor,
-                centre: torch.Tensor | None = None, offsets: dict | None = None, backend: str = "torch") -> RenderOutput:
+                centre: torch.Tensor | None = None, offsets: dict | None = None, backend: str = "auto") -> RenderOutput:
     """Render Gaussians, optionally offset by the distortion field (`offsets`: position, rotation, log_scale), with
     world-to-camera `w2c` [4, 4] and K [3, 3] (tensor or array); view-dependent colour from camera centre `centre`
-    (default: w2c's, detached); `backend`: the rasterizer's ("torch" on the CPU, "gsplat" on CUDA)."""
+    (default: w2c's, detached); `backend`: the rasterizer's ("auto", "native" or "torch" on the CPU, "gsplat" on
+    CUDA)."""
     K = torch.as_tensor(K, dtype=torch.float32, device=w2c.device)
     if centre is None:
         centre = -w2c[:3, :3].detach().T @ w2c[:3, 3].detach()
@@ -47,7 +48,7 @@ def render_pose(g: Gaussians, w2c: torch.Tensor, K, width: int, height: int, bac
 
 
 def render_view(g: Gaussians, view: View, background: torch.Tensor, offsets: dict | None = None,
-                backend: str = "torch") -> RenderOutput:
+                backend: str = "auto") -> RenderOutput:
     """Render Gaussians (optionally offset by the distortion field) into `view`'s camera at its image's size."""
     H, W = view.image.shape[:2]
     return render_pose(g, torch.linalg.inv(view.c2w), view.K, W, H, background, view.c2w[:3, 3], offsets, backend)

@@ -22,13 +22,14 @@ from lift_core.splatting.densify import DensifyStats, densify_and_prune, remap_a
 from lift_core.splatting.distortion import DistortionField, field_box, l_distort
 from lift_core.splatting.gaussians import PARAMS, Gaussians
 from lift_core.splatting.losses import psnr, ssim
-from lift_core.splatting.rasterize import RenderOutput
+from lift_core.splatting.rasterize import RenderOutput, resolve_backend
 from lift_core.splatting.render import View, render_view
 
 
-def training_device(setting: str) -> tuple[torch.device, str]:
-    """(device, rasterizer backend) for TrainingSettings.device: "cpu" trains with the torch tile rasterizer, "cuda"
-    with gsplat; "auto" picks cuda when torch sees a GPU and gsplat imports, else cpu."""
+def training_device(setting: str, rasterizer: str = "auto") -> tuple[torch.device, str]:
+    """(device, rasterizer backend) for TrainingSettings.device and .rasterizer: "cpu" trains with a CPU tile
+    rasterizer (`rasterizer`: native when numba imports, else torch, for "auto"), "cuda" with gsplat; device "auto"
+    picks cuda when torch sees a GPU and gsplat imports, else cpu."""
     cuda = torch.cuda.is_available()
     try:
         import gsplat  # noqa: F401
@@ -38,7 +39,7 @@ def training_device(setting: str) -> tuple[torch.device, str]:
     if setting == "auto":
         setting = "cuda" if cuda and has_gsplat else "cpu"
     if setting == "cpu":
-        return torch.device("cpu"), "torch"
+        return torch.device("cpu"), resolve_backend(rasterizer)
     if setting != "cuda":
         raise ValueError(f"training.device {setting!r}: allowed: auto, cpu, cuda")
     if not cuda:
@@ -98,7 +99,7 @@ class Trainer:
         if not views:
             raise ValueError("training needs at least one view")
         self.s = settings
-        self.device, self.backend = training_device(settings.device)
+        self.device, self.backend = training_device(settings.device, settings.rasterizer)
         self.views = [view_on(v, self.device) for v in views]
         self.eval_views = [view_on(v, self.device) for v in eval_views or []]
         # the field's stamp of each view; the one-axis ablation puts the views in order along t_i

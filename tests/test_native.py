@@ -1,0 +1,111 @@
+"""The `native` CPU rasterizer (compiled compositing, lift_core/splatting/native.py) held to the dense reference:
+values and every gradient on random scenes with the awkward cases (behind the camera, off-screen, huge and tiny
+Gaussians, saturated tiles), the torch backend in float32, training, and the fall-back without numba."""
+
+import math
+import warnings
+
+import pytest
+import torch
+
+from lift_core.splatting import native
+from lift_core.splatting import rasterize as R
+from tests.test_rasterize import random_scene
+
+pytestmark = pytest.mark.skipif(not native.available(), reason="numba is not installed")
+
+
+def awkward_scene(seed=0):
+    """400 random Gaussians plus: 20 behind the camera, 20 far off-screen, 5 huge ones covering the image, 40 tiny
+    ones, and a wall of 100 in front of the left half whose layers saturate its tiles."""
+    params, viewmat, K = random_scene(400, 40, seed=seed)
+    g = torch.Generator().manual_seed(seed + 1)
+    means, quats, scales, opacities, colors = params
+    extra = []
+    behind = torch.stack([torch.randn(20, generator=g), torch.randn(20, generator=g), -torch.rand(20, generator=g) - 0.5], -1)
+    extra.append((behind, torch.full((20, 3), 0.2)))
+    off = torch.stack([torch.rand(20, generator=g) * 20 + 10, torch.randn(20, generator=g), torch.full((20,), 4.0)], -1)
+    extra.append((off, torch.full((20, 3), 0.3)))
+    huge = torch.stack([torch.randn(5, generator=g) * 0.2, torch.randn(5, generator=g) * 0.2,
+                        6.0 + 0.1 * torch.arange(5.0)], -1)          # distinct depths: no ties in the order
+    extra.append((huge, torch.full((5, 3), 3.0)))
+    tiny = torch.stack([torch.rand(40, generator=g) * 2 - 1, torch.rand(40, generator=g) * 2 - 1,
+                        torch.rand(40, generator=g) + 3], -1)
+    extra.append((tiny, torch.full((40, 3), 1e-3)))
+    wall = torch.stack([-torch.rand(100, generator=g) * 0.3 - 0.3, torch.rand(100, generator=g) * 0.6 - 0.3,
+                        torch.rand(100, generator=g) * 0.2 + 2.0], -1)
+    extra.append((wall, torch.full((100, 3), 0.15)))
+    for m, s in extra:
+        n = len(m)
+        means = torch.cat([means, m.double()])
+        scales = torch.cat([scales, s.double()])
+        quats = torch.cat([quats, torch.randn(n, 4, generator=g).double()])
+        # At most 0.35: the 1/255 contour then lies inside 3 sigma, where the tile lists reach, so the dense
+        # reference (every Gaussian at every pixel) is the exact answer for these too.
+        op = torch.full((n,), 0.35) if s[0, 0] == 0.15 else torch.rand(n, generator=g) * 0.3 + 0.05
+        opacities = torch.cat([opacities, op.double()])
+        colors = torch.cat([colors, torch.rand(n, 3, generator=g).double()])
+    return [means, quats, scales, opacities, colors], viewmat, K
+
+
+def outputs_and_grads(backend, params, viewmat, K, W, dtype=torch.float64):
+    params = [p.to(dtype).clone().requires_grad_(True) for p in params]
+    out = R.rasterize(*params, viewmat.to(dtype), K.to(dtype), W, W, torch.tensor([0.3, 0.6, 0.9], dtype=dtype),
+                      backend=backend)
+    out.info.means2d.retain_grad()
+    target = torch.linspace(0, 1, W * W * 3, dtype=dtype).reshape(W, W, 3)
+    loss = ((out.rgb - target) ** 2).sum() + 0.7 * out.alpha.sum() + 0.1 * out.depth.sum()
+    loss.backward()
+    return [out.rgb, out.alpha, out.depth], [p.grad for p in params] + [out.info.means2d.grad]
+
+
+@pytest.mark.parametrize("seed", [0, 1])
+def test_native_equals_the_dense_reference_in_values_and_every_gradient(seed):
+    params, viewmat, K = awkward_scene(seed)
+    ref_out, ref_grads = outputs_and_grads("dense", params, viewmat, K, 40)
+    out, grads = outputs_and_grads("native", params, viewmat, K, 40)
+    assert ref_out[1].max() > 0.9995 and ref_out[1].mean() > 0.3         # saturating pixels, a covered image
+    for name, a, b in zip(["rgb", "alpha", "depth", "means", "quats", "scales", "opacities", "colors", "means2d"],
+                          ref_out + ref_grads, out + grads):
+        torch.testing.assert_close(b, a, rtol=1e-5, atol=1e-5 * float(a.detach().abs().max()), msg=name)
+    assert float(grads[0][400:420].abs().max()) == 0.0                   # behind the camera: no gradient
+    assert float(grads[0][420:440].abs().max()) == 0.0                   # off-screen: none either
+
+
+def test_native_equals_the_torch_backend_in_float32():
+    params, viewmat, K = awkward_scene(2)
+    ref_out, ref_grads = outputs_and_grads("torch", params, viewmat, K, 40, torch.float32)
+    out, grads = outputs_and_grads("native", params, viewmat, K, 40, torch.float32)
+    for a, b in zip(ref_out + ref_grads, out + grads):
+        assert b.dtype == torch.float32
+        torch.testing.assert_close(b, a, rtol=1e-4, atol=1e-4 * float(a.detach().abs().max()))
+
+
+def test_training_with_either_cpu_backend_reaches_the_same_loss():
+    params, viewmat, K = random_scene(300, 32, dtype=torch.float32, seed=4)
+    target = torch.linspace(0, 1, 32 * 32 * 3).reshape(32, 32, 3)
+    losses = {}
+    for backend in ("torch", "native"):
+        leaves = [p.clone().requires_grad_(True) for p in params]
+        optimizer = torch.optim.Adam(leaves, lr=0.01)
+        for _ in range(5):
+            optimizer.zero_grad()
+            out = R.rasterize(leaves[0], leaves[1], leaves[2], leaves[3].clamp(0.01, 0.99), leaves[4], viewmat, K,
+                              32, 32, torch.ones(3), backend=backend)
+            loss = ((out.rgb - target) ** 2).mean()
+            loss.backward()
+            optimizer.step()
+        losses[backend] = float(loss)
+    assert math.isclose(losses["native"], losses["torch"], rel_tol=1e-4)
+
+
+def test_without_numba_auto_falls_back_to_torch_with_one_warning(monkeypatch):
+    monkeypatch.setattr(native, "njit", None)
+    monkeypatch.setattr(R, "_WARNED", False)
+    with pytest.warns(UserWarning, match="numba is not installed"):
+        assert R.resolve_backend("auto") == "torch"
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        assert R.resolve_backend("auto") == "torch"                       # once only
+    with pytest.raises(RuntimeError, match="pip install numba, or set training.rasterizer to auto or torch"):
+        R.resolve_backend("native")
