@@ -95,7 +95,7 @@ def test_training_with_either_cpu_backend_reaches_the_same_loss():
             loss = ((out.rgb - target) ** 2).mean()
             loss.backward()
             optimizer.step()
-        losses[backend] = float(loss)
+        losses[backend] = loss.item()
     assert math.isclose(losses["native"], losses["torch"], rel_tol=1e-4)
 
 
