@@ -125,6 +125,39 @@ def direction_motion(direction: DirectionSettings, k: int) -> np.ndarray:
     return make_c2w(R, pivot - R @ pivot)
 
 
+class _Tree:
+    """The growing lists of a plan: views (c2w, step counts, predecessor, clip) and clips."""
+
+    def __init__(self):
+        self.c2w: list[np.ndarray] = [np.eye(4)]
+        self.steps: list[np.ndarray] = [np.zeros(2)]   # signed step counts along (t_i, t_j)
+        self.predecessor: list[int] = [-1]
+        self.clip_of_view: list[str | None] = [None]
+        self.clips: list[Clip] = []
+
+    def add_clip(self, clip_id: str, level: int, direction: str, parent: Clip | None, anchor: int,
+                 poses: list[np.ndarray]) -> Clip:
+        """Append a clip starting at view `anchor` whose new views have the poses `poses` (frames 1..T-1); frame k is
+        k steps from the anchor along `direction`'s stamp axis."""
+        axis, sign = _STAMP_AXIS[direction]
+        views = [anchor]
+        for k, pose in enumerate(poses, start=1):
+            self.c2w.append(pose)
+            s = self.steps[anchor].copy()
+            s[axis] += sign * k
+            self.steps.append(s)
+            self.predecessor.append(views[-1])
+            self.clip_of_view.append(clip_id)
+            views.append(len(self.c2w) - 1)
+        clip = Clip(clip_id, level, direction, None if parent is None else parent.id, tuple(views))
+        self.clips.append(clip)
+        return clip
+
+    def plan(self, settings: TrajectorySettings) -> Plan:
+        return Plan(settings, tuple(self.clips), np.stack(self.c2w), _stamps(self.steps), np.array(self.predecessor),
+                    tuple(self.clip_of_view))
+
+
 def plan_trajectory(settings: TrajectorySettings) -> Plan:
     """Plan the articulated trajectory tree for `settings` (or read it from `settings.file`); see `Plan` for
     conventions."""
@@ -132,12 +165,7 @@ def plan_trajectory(settings: TrajectorySettings) -> Plan:
         return plan_from_camera_path(read_camera_path(settings.file, settings.frames_per_clip), settings)
     T = settings.frames_per_clip
     directions = {d.name: d for d in settings.directions}
-    c2w: list[np.ndarray] = [np.eye(4)]
-    steps: list[np.ndarray] = [np.zeros(2)]   # signed step counts along (t_i, t_j)
-    predecessor: list[int] = [-1]
-    clip_of_view: list[str | None] = [None]
-    clips: list[Clip] = []
-
+    tree = _Tree()
     frontier: list[Clip | None] = [None]      # clips whose last view anchors the next level; None = input view
     for level in range(1, settings.levels + 1):
         next_frontier: list[Clip] = []
@@ -147,22 +175,10 @@ def plan_trajectory(settings: TrajectorySettings) -> Plan:
                 if parent is not None and settings.skip_backtracking and OPPOSITE[name] == parent.direction:
                     continue
                 clip_id = name if parent is None else f"{parent.id}/{name}"
-                views = [anchor]
-                axis, sign = _STAMP_AXIS[name]
-                for k in range(1, T):
-                    c2w.append(c2w[anchor] @ direction_motion(direction, k))
-                    s = steps[anchor].copy()
-                    s[axis] += sign * k
-                    steps.append(s)
-                    predecessor.append(views[-1])
-                    clip_of_view.append(clip_id)
-                    views.append(len(c2w) - 1)
-                clip = Clip(clip_id, level, name, None if parent is None else parent.id, tuple(views))
-                clips.append(clip)
-                next_frontier.append(clip)
+                poses = [tree.c2w[anchor] @ direction_motion(direction, k) for k in range(1, T)]
+                next_frontier.append(tree.add_clip(clip_id, level, name, parent, anchor, poses))
         frontier = next_frontier
-
-    return Plan(settings, tuple(clips), np.stack(c2w), _stamps(steps), np.array(predecessor), tuple(clip_of_view))
+    return tree.plan(settings)
 
 
 def _stamps(steps: list[np.ndarray]) -> np.ndarray:
@@ -255,11 +271,8 @@ def plan_from_camera_path(document: dict, settings: TrajectorySettings) -> Plan:
     Stamps are derived as the planner derives them: frame k of a clip is k steps from its anchor along the clip's
     direction (given, or the way its last camera moved)."""
     source = document.get("source", "camera path")
-    c2w: list[np.ndarray] = [np.eye(4)]
-    steps: list[np.ndarray] = [np.zeros(2)]
-    predecessor: list[int] = [-1]
-    clip_of_view: list[str | None] = [None]
-    clips: list[Clip] = []
+    tree = _Tree()
+    c2w, clips = tree.c2w, tree.clips
     by_id: dict[str, Clip] = {}
     if not document["clips"]:
         raise CameraPathError(f"{source}: no clips")
@@ -302,20 +315,8 @@ def plan_from_camera_path(document: dict, settings: TrajectorySettings) -> Plan:
         if direction not in _STAMP_AXIS:
             raise CameraPathError(f"{where}: direction {direction!r}; give one of left, right, up, down (or a clip "
                                   "that moves)")
-        axis, sign = _STAMP_AXIS[direction]
-        views = [anchor]
-        for k in range(1, len(poses)):
-            c2w.append(poses[k])
-            s = steps[anchor].copy()
-            s[axis] += sign * k
-            steps.append(s)
-            predecessor.append(views[-1])
-            clip_of_view.append(clip_id)
-            views.append(len(c2w) - 1)
-        clip = Clip(clip_id, level, direction, None if parent is None else parent.id, tuple(views))
-        clips.append(clip)
-        by_id[clip_id] = clip
-    return Plan(settings, tuple(clips), np.stack(c2w), _stamps(steps), np.array(predecessor), tuple(clip_of_view))
+        by_id[clip_id] = tree.add_clip(clip_id, level, direction, parent, anchor, list(poses[1:]))
+    return tree.plan(settings)
 
 
 def camera_path_poses(path: str | Path) -> np.ndarray:

@@ -8,6 +8,7 @@ from __future__ import annotations
 import math
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
+from pathlib import Path
 from typing import Protocol
 
 import numpy as np
@@ -105,6 +106,17 @@ def sample_on_grid(values: np.ndarray, scale: tuple[float, float], corner: tuple
     inside = ((row >= 0) & (row < h))[:, None] & ((col >= 0) & (col < w))[None, :]
     sampled = values[np.clip(row, 0, h - 1)][:, np.clip(col, 0, w - 1)]
     return sampled, inside
+
+
+def checkpoint_path(settings, model: str, install_hint: str) -> Path:
+    """Return `settings.checkpoint` as a path that exists; raise MatchingError naming `model` and the fix otherwise."""
+    if not settings.checkpoint:
+        raise MatchingError("matching.checkpoint is not set; " + install_hint)
+    path = Path(settings.checkpoint).expanduser()
+    if not path.exists():
+        raise MatchingError(f"{model} checkpoint {path} does not exist; put the checkpoint there or change "
+                            "matching.checkpoint")
+    return path
 
 
 def pointmap_grid(image_hw: tuple[int, int], pointmap_size: int) -> tuple[int, int]:

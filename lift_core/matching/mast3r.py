@@ -33,6 +33,7 @@ from lift_core.config import MatchingSettings
 from lift_core.matching.base import (
     MatchingError,
     PairPointmaps,
+    checkpoint_path,
     default_min_conf,
     log_confidence,
     pointmap_grid,
@@ -143,12 +144,7 @@ class Mast3rMatcher:
     weight_free = False
 
     def __init__(self, settings: MatchingSettings):
-        if not settings.checkpoint:
-            raise MatchingError("matching.checkpoint is not set; " + INSTALL_HINT)
-        path = Path(settings.checkpoint).expanduser()
-        if not path.exists():
-            raise MatchingError(f"MASt3R checkpoint {path} does not exist; put the checkpoint there or change "
-                                "matching.checkpoint")
+        path = checkpoint_path(settings, "MASt3R", INSTALL_HINT)
         self.model = load_model(path, settings.allow_pickle).to(settings.device).eval()
         self.device = settings.device
         self.image_size = settings.image_size

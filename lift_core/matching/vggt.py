@@ -34,6 +34,7 @@ from lift_core.config import MatchingSettings
 from lift_core.matching.base import (
     MatchingError,
     ViewChunk,
+    checkpoint_path,
     default_min_conf,
     log_confidence,
     pointmap_grid,
@@ -155,13 +156,7 @@ class VggtMatcher:
     def __init__(self, settings: MatchingSettings, model=None):
         """Load `settings.checkpoint`, or take `model` (a VGGT module, for tests with tiny random networks)."""
         if model is None:
-            if not settings.checkpoint:
-                raise MatchingError("matching.checkpoint is not set; " + INSTALL_HINT)
-            path = Path(settings.checkpoint).expanduser()
-            if not path.exists():
-                raise MatchingError(f"VGGT checkpoint {path} does not exist; put the checkpoint there or change "
-                                    "matching.checkpoint")
-            model = load_model(path)
+            model = load_model(checkpoint_path(settings, "VGGT", INSTALL_HINT))
         self.model = model.to(settings.device).eval()
         self.device = settings.device
         self.pointmap_size = settings.pointmap_size
