@@ -371,6 +371,12 @@ def register(images: np.ndarray, pairs: list[PairPointmaps], settings: Alignment
         log.update(ga_log)
     else:
         depth = depth0
+    return _registration(images, c2w, K, depth, conf, settings, log)
+
+
+def _registration(images, c2w, K, depth, conf, settings: AlignmentSettings, log: dict) -> Registration:
+    """The Registration of registered cameras and coarse depth, with its point cloud (voxel: `voxel_size` x the
+    median depth)."""
     valid = depth[depth > 0]
     voxel = settings.voxel_size * (float(np.median(valid)) if len(valid) else 1.0)
     points, colours = merge_point_cloud(images, c2w, K, depth, conf, settings.min_conf, voxel)
@@ -448,9 +454,5 @@ def register_chunks(images: np.ndarray, chunks: list[ViewChunk], settings: Align
     focal = estimate_focal(pts, conf * (conf > settings.min_conf))
     K = intrinsics(focal, focal, w / 2, h / 2)
     depth = np.where((pts[..., 2] > 0) & (conf > 0), pts[..., 2], 0.0).astype(np.float32)
-    log: dict = {"focal_px": focal, "pointmap_size": [w, h], "chunks": chunk_log}
-    valid = depth[depth > 0]
-    voxel = settings.voxel_size * (float(np.median(valid)) if len(valid) else 1.0)
-    points, colours = merge_point_cloud(images, c2w, K, depth, conf, settings.min_conf, voxel)
-    log["points"] = len(points)
-    return Registration(c2w, K, depth, conf, points, colours, log)
+    return _registration(images, c2w, K, depth, conf, settings,
+                         {"focal_px": focal, "pointmap_size": [w, h], "chunks": chunk_log})

@@ -169,15 +169,15 @@ def match_views(ws: Workspace, image: StageRef, clips: list[StageRef], plan: Pla
                                          ProgressBar("matching", get_run_logger()))
     store, group = ws.store(), ws.group(image.image, "pointmaps", key)
     if facts.get("chunks"):
-        store.write_array(group, "chunk", np.concatenate([np.full(len(c.frames), k) for k, c in enumerate(result)]))
-        names, convention = CHUNK_ARRAYS, "chunks: c2w camera to the chunk's frame, pts in each view's camera frame"
+        arrays = {"chunk": np.concatenate([np.full(len(c.frames), k) for k, c in enumerate(result)]),
+                  **{n: np.concatenate([np.asarray(getattr(c, n)) for c in result]) for n in CHUNK_ARRAYS}}
+        convention = "chunks: c2w camera to the chunk's frame, pts in each view's camera frame"
     else:
-        store.write_array(group, "pairs", np.array([[p.i, p.j] for p in result], np.int64))
-        names, convention = PAIR_ARRAYS, "OpenCV camera frame of each pair's first view; arbitrary scale per pair"
-    for name in names:
-        stacked = np.concatenate([np.asarray(getattr(c, name)) for c in result]) if facts.get("chunks") else \
-            np.stack([getattr(p, name) for p in result]).astype(np.float32)
-        store.write_array(group, name, stacked, chunks=(1,) + stacked.shape[1:])
+        arrays = {"pairs": np.array([[p.i, p.j] for p in result], np.int64),
+                  **{n: np.stack([getattr(p, n) for p in result]).astype(np.float32) for n in PAIR_ARRAYS}}
+        convention = "OpenCV camera frame of each pair's first view; arbitrary scale per pair"
+    for name, array in arrays.items():     # per-view maps chunked one view (or pair) a chunk, index arrays whole
+        store.write_array(group, name, array, chunks=(1,) + array.shape[1:] if array.ndim > 2 else None)
     store.mark_complete(group, convention=convention, **facts)
     return StageRef(stage="pointmaps", key=key, image=image.image, group=group, facts=facts)
 

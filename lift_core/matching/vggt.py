@@ -29,7 +29,7 @@ from pathlib import Path
 
 import numpy as np
 
-from lift_core.cameras import c2w_to_w2c, quat_wxyz_to_rotmat
+from lift_core.cameras import make_c2w, quat_wxyz_to_rotmat, w2c_to_c2w
 from lift_core.config import MatchingSettings
 from lift_core.matching.base import (
     MatchingError,
@@ -194,7 +194,7 @@ class VggtMatcher:
             depth = pred["depth"][0, ..., 0].float().cpu().numpy().astype(np.float64)
             raw_conf = pred["depth_conf"][0].float().cpu().numpy()
             pts = unproject_depth(depth, K)
-            c2w = np.stack([c2w_to_w2c(np.concatenate([m, [[0.0, 0.0, 0.0, 1.0]]])) for m in w2c])
+            c2w = w2c_to_c2w(make_c2w(w2c[:, :3, :3], w2c[:, :3, 3]))
             maps, confs = [], []
             for n in range(len(chunk)):
                 p, inside = sample_on_grid(pts[n], (width / W, height / H), (0, top), (H, W), grid)

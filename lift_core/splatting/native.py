@@ -1,6 +1,7 @@
 """`native` CPU rasterizer: the tile rasterizer's compositing and its gradients as compiled kernels (numba), one
-thread per tile, with early termination at saturated transmittance. Projection and binning stay in torch (shared
-with the `torch` backend, `rasterize.bin_tiles`); the kernels read the tiles' depth-sorted Gaussian lists.
+thread per tile, with early termination at saturated transmittance. Projection and the tile ranges stay in torch
+(shared with the `torch` backend: `rasterize.project`, `rasterize.tile_ranges`); a compiled pass (`bin_tiles`) fills
+each tile's Gaussian list near to far, and the kernels composite those lists.
 
 Rules are the torch backend's (module docstring of `rasterize`): alpha = min(0.999, opacity exp(power)) where
 power = -0.5 d^T conic d <= 0, Gaussians with alpha < 1/255 skipped, compositing stopped before the Gaussian that would
