@@ -1,6 +1,7 @@
-"""The `native` CPU rasterizer (compiled compositing, lift_core/splatting/native.py) held to the dense reference:
-values and every gradient on random scenes with the awkward cases (behind the camera, off-screen, huge and tiny
-Gaussians, saturated tiles), the torch backend in float32, training, and the fall-back without numba."""
+"""The `native` CPU rasterizer (compiled projection and compositing, lift_core/splatting/native.py) held to the dense
+reference: values and every gradient on random scenes with the awkward cases (behind the camera, off-screen, huge and
+tiny Gaussians, saturated tiles), the compiled projection against the torch one, the torch backend in float32,
+training, and the fall-back without numba."""
 
 import math
 import warnings
@@ -70,6 +71,52 @@ def test_native_equals_the_dense_reference_in_values_and_every_gradient(seed):
         torch.testing.assert_close(b, a, rtol=1e-5, atol=1e-5 * float(a.detach().abs().max()), msg=name)
     assert float(grads[0][400:420].abs().max()) == 0.0                   # behind the camera: no gradient
     assert float(grads[0][420:440].abs().max()) == 0.0                   # off-screen: none either
+
+
+def test_compiled_projection_equals_the_torch_projection_and_its_gradients():
+    """Every output and the gradients of a random linear function of them, for Gaussians behind the camera, at the
+    near plane, beyond the Jacobian's clamp, with a zero quaternion, seen by a rotated camera with fx != fy."""
+    g = torch.Generator().manual_seed(3)
+    n = 600
+    means = torch.randn(n, 3, generator=g, dtype=torch.float64) * 2 + torch.tensor([0.0, 0.0, 2.0], dtype=torch.float64)
+    means[:30, 2] = -1.0
+    means[30:60, 2] = 0.005
+    means[60:90, 0] = 40.0
+    quats = torch.randn(n, 4, generator=g, dtype=torch.float64)
+    quats[0] = 0.0
+    scales = torch.exp(torch.randn(n, 3, generator=g, dtype=torch.float64) - 2)
+    c, s_ = math.cos(0.3), math.sin(0.3)
+    viewmat = torch.tensor([[1, 0, 0, 0.1], [0, c, -s_, -0.2], [0, s_, c, 0.5], [0, 0, 0, 1]], dtype=torch.float64)
+    K = torch.tensor([[100.0, 0, 64], [0, 110, 50], [0, 0, 1]], dtype=torch.float64)
+    weights = [torch.randn(n, k, generator=g, dtype=torch.float64) for k in (2, 3)] + [
+        torch.randn(n, generator=g, dtype=torch.float64)]
+    results = []
+    for compiled in (False, True):
+        leaves = [p.clone().requires_grad_(True) for p in (means, quats, scales)]
+        if compiled:
+            out = native.project(*leaves, viewmat, K, 128, 100)
+        else:
+            p = R.project(leaves[0], leaves[1], leaves[2], torch.ones(n, dtype=torch.float64), viewmat, K, 128, 100)
+            out = (p.means2d, p.conics, p.depths, p.radii)
+        sum((o * w).sum() for o, w in zip(out[:3], weights)).backward()
+        results.append((out, [x.grad for x in leaves]))
+    (ref, ref_grads), (got, grads) = results
+    assert torch.equal(got[3], ref[3]) and int((ref[3] == 0).sum()) > 60       # the same culled and kept
+    for name, a, b in zip(["means2d", "conics", "depths", "d_means", "d_quats", "d_scales"],
+                          list(ref[:3]) + ref_grads, list(got[:3]) + grads):
+        torch.testing.assert_close(b, a, rtol=1e-9, atol=1e-9 * float(a.abs().max()), msg=name)
+
+
+def test_a_camera_that_needs_a_gradient_gets_one_from_the_native_backend():
+    params, viewmat, K = random_scene(200, 32, seed=5)
+    grads = []
+    for backend in ("torch", "native"):
+        vm = viewmat.clone().requires_grad_(True)
+        out = R.rasterize(*params, vm, K, 32, 32, torch.ones(3, dtype=torch.float64), backend=backend)
+        out.rgb.sum().backward()
+        grads.append(vm.grad)
+    assert float(grads[0].abs().max()) > 0
+    torch.testing.assert_close(grads[1], grads[0], rtol=1e-6, atol=1e-9)
 
 
 def test_native_equals_the_torch_backend_in_float32():

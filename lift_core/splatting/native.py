@@ -1,7 +1,11 @@
-"""`native` CPU rasterizer: the tile rasterizer's compositing and its gradients as compiled kernels (numba), one
-thread per tile, with early termination at saturated transmittance. Projection and the tile ranges stay in torch
-(shared with the `torch` backend: `rasterize.project`, `rasterize.tile_ranges`); a compiled pass (`bin_tiles`) fills
-each tile's Gaussian list near to far, and the kernels composite those lists.
+"""`native` CPU rasterizer: projection, tile binning and compositing with their gradients as compiled kernels
+(numba), threads over Gaussians and tiles, compositing with early termination at saturated transmittance. The tile
+ranges come from `rasterize.tile_ranges` (shared with the `torch` backend); `bin_tiles` fills each tile's list near
+to far and leaves out the tiles of a Gaussian's range where its alpha stays below 1/255 at every pixel centre (the
+least of d^T conic d over the tile's rectangle, found on its edges), which is exact: compositing would skip the
+Gaussian at each of those pixels. Each tile copies its list's parameters into one contiguous block before its pixels
+read it. When the camera itself needs a gradient (test-pose refinement), projection runs in torch (`rasterize.project`)
+and only binning and compositing are compiled.
 
 Rules are the torch backend's (module docstring of `rasterize`): alpha = min(0.999, opacity exp(power)) where
 power = -0.5 d^T conic d <= 0, Gaussians with alpha < 1/255 skipped, compositing stopped before the Gaussian that would
@@ -10,7 +14,7 @@ bring the transmittance to 1e-4 or below. Arithmetic is float64 inside the kerne
 Backward walks each pixel's list back to front from its final transmittance (T_k = T_{k+1} / (1 - alpha_k)), as
 gsplat's CUDA kernel does: with g_k = dL/dC . c_k + dL/dA + dL/dD z_k and S_k = sum_{j > k} w_j g_j,
 dL/dalpha_k = T_k g_k - S_k / (1 - alpha_k). Gradients are written per list entry (an entry belongs to one tile, so
-threads never share one) and summed per Gaussian in torch.
+threads never share one) and summed per Gaussian. The projection's backward is written out in `_project_backward`.
 
 The kernels compile on first use (a few seconds) and are cached by numba next to this file or in the user's cache.
 Without numba, `available()` is False and `training.rasterizer: auto` uses the torch backend.
@@ -26,9 +30,8 @@ try:
 except ImportError:                 # the torch backend is used instead (rasterize.resolve_backend warns once)
     njit = None
 
-ALPHA_MAX = 0.999
-ALPHA_MIN = 1.0 / 255.0
-T_MIN = 1e-4
+from lift_core.splatting.conventions import ALPHA_MAX, ALPHA_MIN, EPS_2D, NEAR, T_MIN
+
 # exp(power) < 1/255 below this, so alpha = opacity * exp(power) < 1/255 whatever the opacity (<= 1): such a
 # Gaussian is skipped without computing the exponential (ln(1/255) = -5.5413).
 POWER_MIN = -5.5414
@@ -39,12 +42,27 @@ def available() -> bool:
 
 
 if njit is not None:
+    @njit(inline="always")
+    def _tile_params(gauss, start, count, means2d, conics, opacities, colors, depths):
+        """The tile's list as one contiguous block [count, 10]: x, y, conic a, b, c, opacity, r, g, b, z (each list
+        entry is read by every pixel of the tile)."""
+        P = np.empty((count, 10))
+        for j in range(count):
+            n = gauss[start + j]
+            P[j, 0], P[j, 1] = means2d[n, 0], means2d[n, 1]
+            P[j, 2], P[j, 3], P[j, 4] = conics[n, 0], conics[n, 1], conics[n, 2]
+            P[j, 5] = opacities[n]
+            P[j, 6], P[j, 7], P[j, 8] = colors[n, 0], colors[n, 1], colors[n, 2]
+            P[j, 9] = depths[n]
+        return P
+
     @njit(parallel=True, cache=True, fastmath=False)
     def _forward(means2d, conics, opacities, colors, depths, gauss, offsets, counts, width, height, tile, tiles_x,
                  rgb, acc, depth, final_t, last):
         for t in prange(len(offsets)):
             x0, y0 = (t % tiles_x) * tile, (t // tiles_x) * tile
-            start, end = offsets[t], offsets[t] + counts[t]
+            start, count = offsets[t], counts[t]
+            P = _tile_params(gauss, start, count, means2d, conics, opacities, colors, depths)
             for py in range(y0, min(y0 + tile, height)):
                 for px in range(x0, min(x0 + tile, width)):
                     fx, fy = px + 0.5, py + 0.5
@@ -54,41 +72,43 @@ if njit is not None:
                     b_ = 0.0
                     a_sum = 0.0
                     d_sum = 0.0
-                    stop = start
-                    for k in range(start, end):
-                        n = gauss[k]
-                        dx, dy = fx - means2d[n, 0], fy - means2d[n, 1]
-                        power = -0.5 * (conics[n, 0] * dx * dx + conics[n, 2] * dy * dy) - conics[n, 1] * dx * dy
+                    stop = 0
+                    for j in range(count):
+                        dx, dy = fx - P[j, 0], fy - P[j, 1]
+                        power = -0.5 * (P[j, 2] * dx * dx + P[j, 4] * dy * dy) - P[j, 3] * dx * dy
                         if power > 0.0 or power < POWER_MIN:
-                            stop = k + 1
+                            stop = j + 1
                             continue
-                        alpha = min(ALPHA_MAX, opacities[n] * np.exp(power))
+                        alpha = min(ALPHA_MAX, P[j, 5] * np.exp(power))
                         if alpha < ALPHA_MIN:
-                            stop = k + 1
+                            stop = j + 1
                             continue
                         next_t = T * (1.0 - alpha)
                         if next_t <= T_MIN:
                             break
                         w = alpha * T
-                        r += w * colors[n, 0]
-                        g_ += w * colors[n, 1]
-                        b_ += w * colors[n, 2]
+                        r += w * P[j, 6]
+                        g_ += w * P[j, 7]
+                        b_ += w * P[j, 8]
                         a_sum += w
-                        d_sum += w * depths[n]
+                        d_sum += w * P[j, 9]
                         T = next_t
-                        stop = k + 1
+                        stop = j + 1
                     rgb[py, px, 0], rgb[py, px, 1], rgb[py, px, 2] = r, g_, b_
                     acc[py, px] = a_sum
                     depth[py, px] = d_sum
                     final_t[py, px] = T
-                    last[py, px] = stop
+                    last[py, px] = stop          # entries the pixel reached, counted from the tile's first
 
     @njit(parallel=True, cache=True, fastmath=False)
-    def _backward(means2d, conics, opacities, colors, depths, gauss, offsets, width, height, tile, tiles_x,
-                  final_t, last, g_rgb, g_acc, g_depth, d_means2d, d_conics, d_opacities, d_colors, d_depths):
+    def _backward(means2d, conics, opacities, colors, depths, gauss, offsets, counts, width, height, tile, tiles_x,
+                  final_t, last, g_rgb, g_acc, g_depth, entries):
+        """Gradients per list entry into entries [M, 10]: means2d (2), conics (3), opacity, colour (3), depth."""
         for t in prange(len(offsets)):
             x0, y0 = (t % tiles_x) * tile, (t // tiles_x) * tile
-            start = offsets[t]
+            start, count = offsets[t], counts[t]
+            P = _tile_params(gauss, start, count, means2d, conics, opacities, colors, depths)
+            D = np.zeros((count, 10))
             for py in range(y0, min(y0 + tile, height)):
                 for px in range(x0, min(x0 + tile, width)):
                     fx, fy = px + 0.5, py + 0.5
@@ -96,54 +116,96 @@ if njit is not None:
                     ga, gd = g_acc[py, px], g_depth[py, px]
                     T = final_t[py, px]
                     after = 0.0                                  # sum over later Gaussians of w_j g_j
-                    for k in range(last[py, px] - 1, start - 1, -1):
-                        n = gauss[k]
-                        dx, dy = fx - means2d[n, 0], fy - means2d[n, 1]
-                        power = -0.5 * (conics[n, 0] * dx * dx + conics[n, 2] * dy * dy) - conics[n, 1] * dx * dy
+                    for j in range(last[py, px] - 1, -1, -1):
+                        dx, dy = fx - P[j, 0], fy - P[j, 1]
+                        power = -0.5 * (P[j, 2] * dx * dx + P[j, 4] * dy * dy) - P[j, 3] * dx * dy
                         if power > 0.0 or power < POWER_MIN:
                             continue
                         G = np.exp(power)
-                        raw = opacities[n] * G
+                        raw = P[j, 5] * G
                         alpha = min(ALPHA_MAX, raw)
                         if alpha < ALPHA_MIN:
                             continue
                         T = T / (1.0 - alpha)
                         w = alpha * T
-                        d_colors[k, 0] += w * gr
-                        d_colors[k, 1] += w * gg
-                        d_colors[k, 2] += w * gb
-                        d_depths[k] += w * gd
-                        g_k = gr * colors[n, 0] + gg * colors[n, 1] + gb * colors[n, 2] + ga + gd * depths[n]
+                        D[j, 6] += w * gr
+                        D[j, 7] += w * gg
+                        D[j, 8] += w * gb
+                        D[j, 9] += w * gd
+                        g_k = gr * P[j, 6] + gg * P[j, 7] + gb * P[j, 8] + ga + gd * P[j, 9]
                         d_alpha = T * g_k - after / (1.0 - alpha)
                         after += w * g_k
                         if raw > ALPHA_MAX:                      # clamped: no gradient to opacity or shape
                             continue
-                        d_opacities[k] += d_alpha * G
+                        D[j, 5] += d_alpha * G
                         d_power = d_alpha * alpha
-                        d_conics[k, 0] += -0.5 * dx * dx * d_power
-                        d_conics[k, 1] += -dx * dy * d_power
-                        d_conics[k, 2] += -0.5 * dy * dy * d_power
-                        d_means2d[k, 0] += (conics[n, 0] * dx + conics[n, 1] * dy) * d_power
-                        d_means2d[k, 1] += (conics[n, 2] * dy + conics[n, 1] * dx) * d_power
+                        D[j, 2] += -0.5 * dx * dx * d_power
+                        D[j, 3] += -dx * dy * d_power
+                        D[j, 4] += -0.5 * dy * dy * d_power
+                        D[j, 0] += (P[j, 2] * dx + P[j, 3] * dy) * d_power
+                        D[j, 1] += (P[j, 4] * dy + P[j, 3] * dx) * d_power
+            entries[start:start + count] = D
 
 
 if njit is not None:
-    @njit(cache=True)
-    def _fill(vis, order, x0, x1, y0, y1, tiles_x, n_tiles):
+    @njit(inline="always")
+    def _edge(d_fixed, lo, hi, q_fixed, q_cross, q_free):
+        """Least d^T Q d on a rectangle's edge: one offset fixed at d_fixed, the other in [lo, hi] (Q's diagonal
+        entries q_fixed, q_free for them, q_cross off the diagonal)."""
+        d = min(max(-q_cross * d_fixed / q_free, lo), hi)
+        return q_fixed * d_fixed * d_fixed + 2.0 * q_cross * d_fixed * d + q_free * d * d
+
+    @njit(inline="always")
+    def _reaches(m2d, conics, i, limit, x0, x1, y0, y1):
+        """Whether Gaussian i's d^T conic d falls to `limit` (alpha 1/255) anywhere in the pixel-centre rectangle
+        [x0, x1] x [y0, y1]: 0 when its centre lies inside, else the least over the four edges."""
+        mx, my = m2d[i, 0], m2d[i, 1]
+        if x0 <= mx <= x1 and y0 <= my <= y1:
+            return True
+        A, B, C = conics[i, 0], conics[i, 1], conics[i, 2]
+        q = min(_edge(x0 - mx, y0 - my, y1 - my, A, B, C), _edge(x1 - mx, y0 - my, y1 - my, A, B, C),
+                _edge(y0 - my, x0 - mx, x1 - mx, C, B, A), _edge(y1 - my, x0 - mx, x1 - mx, C, B, A))
+        return q <= limit
+
+    @njit(parallel=True, cache=True)
+    def _fill(vis, order, x0, x1, y0, y1, tiles_x, n_tiles, m2d, conics, opacities, tile, width, height):
+        """Tile lists of the Gaussians `vis` over their tile ranges, each list near to far (`order`), a tile left out
+        of a Gaussian's list where its alpha stays below 1/255 at every pixel centre of the tile (exact: the
+        compositing would skip it at each of them)."""
+        size = (x1 - x0 + 1) * (y1 - y0 + 1)
+        start = np.cumsum(size) - size
+        keep = np.empty(size.sum(), np.bool_)
+        for k in prange(len(vis)):
+            i = vis[k]
+            # d^T conic d at which opacity exp(-0.5 d^T conic d) = 1/255, a hair over
+            limit = 2.0 * np.log(max(255.0 * opacities[i], 1.0)) * (1.0 + 1e-9) + 1e-9
+            pos = start[k]
+            for ty in range(y0[k], y1[k] + 1):
+                py0, py1 = ty * tile + 0.5, min((ty + 1) * tile, height) - 0.5
+                for tx in range(x0[k], x1[k] + 1):
+                    px0, px1 = tx * tile + 0.5, min((tx + 1) * tile, width) - 0.5
+                    keep[pos] = _reaches(m2d, conics, i, limit, px0, px1, py0, py1)
+                    pos += 1
         counts = np.zeros(n_tiles, np.int64)
-        for i in range(len(vis)):
-            for ty in range(y0[i], y1[i] + 1):
-                for tx in range(x0[i], x1[i] + 1):
-                    counts[ty * tiles_x + tx] += 1
+        for k in range(len(vis)):
+            pos = start[k]
+            for ty in range(y0[k], y1[k] + 1):
+                for tx in range(x0[k], x1[k] + 1):
+                    if keep[pos]:
+                        counts[ty * tiles_x + tx] += 1
+                    pos += 1
         offsets = np.cumsum(counts) - counts
         cursor = offsets.copy()
         gauss = np.empty(counts.sum(), np.int64)
-        for i in order:                                  # near to far: every tile's list comes out sorted
-            for ty in range(y0[i], y1[i] + 1):
-                for tx in range(x0[i], x1[i] + 1):
-                    t = ty * tiles_x + tx
-                    gauss[cursor[t]] = vis[i]
-                    cursor[t] += 1
+        for k in order:                                  # near to far: every tile's list comes out sorted
+            pos = start[k]
+            for ty in range(y0[k], y1[k] + 1):
+                for tx in range(x0[k], x1[k] + 1):
+                    if keep[pos]:
+                        t = ty * tiles_x + tx
+                        gauss[cursor[t]] = vis[k]
+                        cursor[t] += 1
+                    pos += 1
         return gauss, offsets, counts
 
 
@@ -155,12 +217,162 @@ if njit is not None:
                 total[gauss[k], c] += entries[k, c]
 
 
-def bin_tiles(vis, x0, x1, y0, y1, depths, tiles_x: int, tiles_y: int):
-    """Return the tile lists (gauss [M], offsets [T], counts [T]) of Gaussians `vis` with inclusive tile ranges
-    x0..x1, y0..y1 and camera depths `depths` (rasterize.tile_ranges): each tile's list sorted near to far."""
-    order = torch.argsort(depths, stable=True).numpy()
+if njit is not None:
+    # Projection, one Gaussian at a time in chunks of CHUNK per thread; the 3 x 3 products are written out into
+    # scratch rows allocated once per chunk (numba's `@` on small arrays allocates and calls BLAS each time).
+    CHUNK = 512
+
+    @njit(inline="always")
+    def _mul(A, B, out, transpose_a, transpose_b):
+        """out = op(A) @ op(B) for 3 x 3 arrays, op transposing when asked."""
+        for j in range(3):
+            for k in range(3):
+                v = 0.0
+                for m in range(3):
+                    a = A[m, j] if transpose_a else A[j, m]
+                    b = B[k, m] if transpose_b else B[m, k]
+                    v += a * b
+                out[j, k] = v
+
+    @njit(inline="always")
+    def _gaussian(means, quats, scales, i, W, t, R, M, WM, S):
+        """Camera point (x, y, z) of Gaussian i and its unit quaternion with the norm before clamping (as
+        cameras.quat_wxyz_to_rotmat: clamped at 1e-12); fills R (rotation), M = R diag(s), WM = W M and the camera
+        covariance S = WM WM^T."""
+        mx, my, mz = means[i, 0], means[i, 1], means[i, 2]
+        x = W[0, 0] * mx + W[0, 1] * my + W[0, 2] * mz + t[0]
+        y = W[1, 0] * mx + W[1, 1] * my + W[1, 2] * mz + t[1]
+        z = W[2, 0] * mx + W[2, 1] * my + W[2, 2] * mz + t[2]
+        qw, qx, qy, qz = quats[i, 0], quats[i, 1], quats[i, 2], quats[i, 3]
+        norm = np.sqrt(qw * qw + qx * qx + qy * qy + qz * qz)
+        n = max(norm, 1e-12)
+        w, a, b, c = qw / n, qx / n, qy / n, qz / n
+        R[0, 0], R[0, 1], R[0, 2] = 1 - 2 * (b * b + c * c), 2 * (a * b - w * c), 2 * (a * c + w * b)
+        R[1, 0], R[1, 1], R[1, 2] = 2 * (a * b + w * c), 1 - 2 * (a * a + c * c), 2 * (b * c - w * a)
+        R[2, 0], R[2, 1], R[2, 2] = 2 * (a * c - w * b), 2 * (b * c + w * a), 1 - 2 * (a * a + b * b)
+        for j in range(3):
+            for k in range(3):
+                M[j, k] = R[j, k] * scales[i, k]
+        _mul(W, M, WM, False, False)
+        _mul(WM, WM, S, False, True)
+        return x, y, z, w, a, b, c, norm
+
+    @njit(inline="always")
+    def _cov2d(S, j00, j02, j11, j12):
+        """(a, b, c) of the 2-D covariance J S J^T + 0.3 I, J = [[j00, 0, j02], [0, j11, j12]]."""
+        a = j00 * j00 * S[0, 0] + 2 * j00 * j02 * S[0, 2] + j02 * j02 * S[2, 2] + EPS_2D
+        b = j00 * j11 * S[0, 1] + j00 * j12 * S[0, 2] + j02 * j11 * S[2, 1] + j02 * j12 * S[2, 2]
+        c = j11 * j11 * S[1, 1] + 2 * j11 * j12 * S[1, 2] + j12 * j12 * S[2, 2] + EPS_2D
+        return a, b, c
+
+    @njit(parallel=True, cache=True, fastmath=False)
+    def _project_forward(means, quats, scales, W, t, fx, fy, cx, cy, width, height, means2d, conics, depths, radii):
+        lo_x, hi_x = -(cx / fx + 0.15 * width / fx), (width - cx) / fx + 0.15 * width / fx
+        lo_y, hi_y = -(cy / fy + 0.15 * height / fy), (height - cy) / fy + 0.15 * height / fy
+        n = len(means)
+        for chunk in prange((n + CHUNK - 1) // CHUNK):
+            R, M, WM, S = np.empty((3, 3)), np.empty((3, 3)), np.empty((3, 3)), np.empty((3, 3))
+            for i in range(chunk * CHUNK, min(n, (chunk + 1) * CHUNK)):
+                x, y, z = _gaussian(means, quats, scales, i, W, t, R, M, WM, S)[:3]
+                depths[i] = z
+                valid = z > NEAR
+                zs = z if valid else 1.0
+                u, v = fx * x / zs + cx, fy * y / zs + cy
+                means2d[i, 0], means2d[i, 1] = u, v
+                tx, ty = min(max(x / zs, lo_x), hi_x), min(max(y / zs, lo_y), hi_y)
+                a, b, c = _cov2d(S, fx / zs, -fx * tx / zs, fy / zs, -fy * ty / zs)
+                det = a * c - b * b
+                valid = valid and det > 0.0
+                if not valid:
+                    det = 1.0
+                conics[i, 0], conics[i, 1], conics[i, 2] = c / det, -b / det, a / det
+                mid = 0.5 * (a + c)
+                r = np.ceil(3.0 * np.sqrt(mid + np.sqrt(max(mid * mid - det, 0.1))))
+                on_screen = u + r > 0 and u - r < width and v + r > 0 and v - r < height
+                radii[i] = int(r) if valid and on_screen else 0
+
+    @njit(parallel=True, cache=True, fastmath=False)
+    def _project_backward(means, quats, scales, W, t, fx, fy, cx, cy, width, height, g_means2d, g_conics, g_depths,
+                          d_means, d_quats, d_scales):
+        lo_x, hi_x = -(cx / fx + 0.15 * width / fx), (width - cx) / fx + 0.15 * width / fx
+        lo_y, hi_y = -(cy / fy + 0.15 * height / fy), (height - cy) / fy + 0.15 * height / fy
+        n = len(means)
+        for chunk in prange((n + CHUNK - 1) // CHUNK):
+            R, M, WM, S = np.empty((3, 3)), np.empty((3, 3)), np.empty((3, 3)), np.empty((3, 3))
+            dS, B, dSw = np.empty((3, 3)), np.empty((3, 3)), np.empty((3, 3))
+            for i in range(chunk * CHUNK, min(n, (chunk + 1) * CHUNK)):
+                x, y, z, w, qx, qy, qz, norm = _gaussian(means, quats, scales, i, W, t, R, M, WM, S)
+                z_valid = z > NEAR
+                zs = z if z_valid else 1.0
+                rx, ry = x / zs, y / zs
+                tx, ty = min(max(rx, lo_x), hi_x), min(max(ry, lo_y), hi_y)
+                j00, j02, j11, j12 = fx / zs, -fx * tx / zs, fy / zs, -fy * ty / zs
+                a, b, c = _cov2d(S, j00, j02, j11, j12)
+                det = a * c - b * b
+                g0, g1, g2 = g_conics[i, 0], g_conics[i, 1], g_conics[i, 2]
+                if z_valid and det > 0.0:      # conic = (c, -b, a) / det
+                    d2 = det * det
+                    ga = (-c * c * g0 + b * c * g1 - b * b * g2) / d2
+                    gb = (2 * b * c * g0 - (det + 2 * b * b) * g1 + 2 * a * b * g2) / d2
+                    gc = (-b * b * g0 + a * b * g1 - a * a * g2) / d2
+                else:                           # det replaced by 1
+                    ga, gb, gc = g2, -g1, g0
+                h = 0.5 * gb                    # G = [[ga, h], [h, gc]]: gradient of the symmetric 2-D covariance
+                # camera covariance: dS = J^T G J; Jacobian: dJ = 2 G J S
+                dS[0, 0], dS[1, 1] = j00 * j00 * ga, j11 * j11 * gc
+                dS[0, 1] = dS[1, 0] = j00 * h * j11
+                dS[0, 2] = dS[2, 0] = j00 * (ga * j02 + h * j12)
+                dS[1, 2] = dS[2, 1] = j11 * (h * j02 + gc * j12)
+                dS[2, 2] = ga * j02 * j02 + 2 * h * j02 * j12 + gc * j12 * j12
+                r0, r2 = ga * j00, ga * j02 + h * j12        # row 0 of G J: (r0, h j11, r2)
+                s0, s2 = h * j00, h * j02 + gc * j12         # row 1: (s0, gc j11, s2)
+                dj00 = 2 * (r0 * S[0, 0] + h * j11 * S[1, 0] + r2 * S[2, 0])
+                dj02 = 2 * (r0 * S[0, 2] + h * j11 * S[1, 2] + r2 * S[2, 2])
+                dj11 = 2 * (s0 * S[0, 1] + gc * j11 * S[1, 1] + s2 * S[2, 1])
+                dj12 = 2 * (s0 * S[0, 2] + gc * j11 * S[1, 2] + s2 * S[2, 2])
+                # world covariance W^T dS W; M = R diag(s) gets 2 dSw M
+                _mul(dS, W, B, False, False)
+                _mul(W, B, dSw, True, False)
+                _mul(dSw, M, B, False, False)               # B = dSw M (dM = 2 B)
+                dR00, dR01, dR02 = 2 * B[0, 0] * scales[i, 0], 2 * B[0, 1] * scales[i, 1], 2 * B[0, 2] * scales[i, 2]
+                dR10, dR11, dR12 = 2 * B[1, 0] * scales[i, 0], 2 * B[1, 1] * scales[i, 1], 2 * B[1, 2] * scales[i, 2]
+                dR20, dR21, dR22 = 2 * B[2, 0] * scales[i, 0], 2 * B[2, 1] * scales[i, 1], 2 * B[2, 2] * scales[i, 2]
+                for k in range(3):
+                    d_scales[i, k] = 2 * (R[0, k] * B[0, k] + R[1, k] * B[1, k] + R[2, k] * B[2, k])
+                dw = 2 * (-qz * dR01 + qy * dR02 + qz * dR10 - qx * dR12 - qy * dR20 + qx * dR21)
+                dx = 2 * (qy * dR01 + qz * dR02 + qy * dR10 - 2 * qx * dR11 - w * dR12 + qz * dR20 + w * dR21
+                          - 2 * qx * dR22)
+                dy = 2 * (-2 * qy * dR00 + qx * dR01 + w * dR02 + qx * dR10 + qz * dR12 - w * dR20 + qz * dR21
+                          - 2 * qy * dR22)
+                dz = 2 * (-2 * qz * dR00 - w * dR01 + qx * dR02 + w * dR10 - 2 * qz * dR11 + qy * dR12 + qx * dR20
+                          + qy * dR21)
+                if norm > 1e-12:                # through q / |q|
+                    dot = w * dw + qx * dx + qy * dy + qz * dz
+                    d_quats[i, 0], d_quats[i, 1] = (dw - w * dot) / norm, (dx - qx * dot) / norm
+                    d_quats[i, 2], d_quats[i, 3] = (dy - qy * dot) / norm, (dz - qz * dot) / norm
+                else:
+                    d_quats[i, 0], d_quats[i, 1], d_quats[i, 2], d_quats[i, 3] = (dw / 1e-12, dx / 1e-12,
+                                                                                 dy / 1e-12, dz / 1e-12)
+                # the Jacobian's entries, the clamped x/z and y/z, and the pixel position, back to the camera point
+                gu, gv = g_means2d[i, 0], g_means2d[i, 1]
+                d_tx = -fx / zs * dj02 if lo_x < rx < hi_x else 0.0
+                d_ty = -fy / zs * dj12 if lo_y < ry < hi_y else 0.0
+                d_cx = (fx * gu + d_tx) / zs
+                d_cy = (fy * gv + d_ty) / zs
+                d_zs = (-fx * dj00 + fx * tx * dj02 - fy * dj11 + fy * ty * dj12
+                        - (fx * gu + d_tx) * x - (fy * gv + d_ty) * y) / (zs * zs)
+                d_cz = g_depths[i] + (d_zs if z_valid else 0.0)
+                for k in range(3):
+                    d_means[i, k] = W[0, k] * d_cx + W[1, k] * d_cy + W[2, k] * d_cz
+
+def bin_tiles(proj, vis, x0, x1, y0, y1, tiles_x: int, tiles_y: int, tile: int, width: int, height: int):
+    """Return the tile lists (gauss [M], offsets [T], counts [T]) of the Gaussians `vis` of `proj`
+    (rasterize.Projected) with inclusive tile ranges x0..x1, y0..y1 (rasterize.tile_ranges): each tile's list sorted
+    near to far, without the tiles of its range where a Gaussian's alpha stays below 1/255."""
+    order = torch.argsort(proj.depths.detach()[vis], stable=True).numpy()
     arrays = [t.contiguous().numpy() for t in (vis, x0, x1, y0, y1)]
-    gauss, offsets, counts = _fill(arrays[0], order, *arrays[1:], tiles_x, tiles_x * tiles_y)
+    gauss, offsets, counts = _fill(arrays[0], order, *arrays[1:], tiles_x, tiles_x * tiles_y, _np(proj.means2d),
+                                   _np(proj.conics), _np(proj.opacities), tile, width, height)
     return torch.from_numpy(gauss), torch.from_numpy(offsets), torch.from_numpy(counts)
 
 
@@ -182,19 +394,17 @@ class _Composite(torch.autograd.Function):
         final_t = np.ones((height, width))
         last = np.zeros((height, width), np.int64)
         _forward(*arrays, gauss, offsets, counts, width, height, tile, tiles_x, rgb, acc, depth, final_t, last)
-        ctx.saved = (arrays, gauss, offsets, width, height, tile, tiles_x, final_t, last)
+        ctx.saved = (arrays, gauss, offsets, counts, width, height, tile, tiles_x, final_t, last)
         dtype = means2d.dtype
         return tuple(torch.from_numpy(x).to(dtype) for x in (rgb, acc, depth))
 
     @staticmethod
     def backward(ctx, g_rgb, g_acc, g_depth):
-        arrays, gauss, offsets, width, height, tile, tiles_x, final_t, last = ctx.saved
-        M, N = len(gauss), len(arrays[0])
-        entries = np.zeros((M, 10))        # per list entry: means2d (2), conics (3), opacity, colour (3), depth
-        d = [entries[:, 0:2], entries[:, 2:5], entries[:, 5], entries[:, 6:9], entries[:, 9]]
-        _backward(*arrays, gauss, offsets, width, height, tile, tiles_x, final_t, last, _np(g_rgb), _np(g_acc),
-                  _np(g_depth), *d)
-        total = np.zeros((N, 10))
+        arrays, gauss, offsets, counts, width, height, tile, tiles_x, final_t, last = ctx.saved
+        entries = np.empty((len(gauss), 10))   # per list entry: means2d (2), conics (3), opacity, colour (3), depth
+        _backward(*arrays, gauss, offsets, counts, width, height, tile, tiles_x, final_t, last, _np(g_rgb),
+                  _np(g_acc), _np(g_depth), entries)
+        total = np.zeros((len(arrays[0]), 10))
         _sum_entries(gauss, entries, total)
         total = torch.from_numpy(total).to(g_rgb.dtype)
         return (total[:, 0:2], total[:, 2:5], total[:, 5], total[:, 6:9], total[:, 9], None, None, None, None, None)
@@ -205,3 +415,37 @@ def composite(proj, colors, bins, width: int, height: int, tile: int, tiles_x: i
     (rasterize.Projected) over the tile lists `bins`, differentiable in means2d, conics, opacities, colors, depths."""
     return _Composite.apply(proj.means2d, proj.conics, proj.opacities, colors, proj.depths, bins, width, height,
                             tile, tiles_x)
+
+
+class _Project(torch.autograd.Function):
+    """(means, quats, scales) -> (means2d, conics, depths, radii) for a fixed camera (viewmat, K): the projection of
+    rasterize.project, its gradient written out (d conic -> d 2-D covariance -> Jacobian and camera covariance ->
+    world covariance -> R diag(s) -> scales and the normalised quaternion; pixel position and depth -> camera point)."""
+
+    @staticmethod
+    def forward(ctx, means, quats, scales, viewmat, K, width, height):
+        arrays = [_np(x) for x in (means, quats, scales)]
+        vm, k = _np(viewmat), _np(K)
+        camera = (vm[:3, :3].copy(), vm[:3, 3].copy(), k[0, 0], k[1, 1], k[0, 2], k[1, 2], width, height)
+        n = len(arrays[0])
+        means2d, conics, depths, radii = np.zeros((n, 2)), np.zeros((n, 3)), np.zeros(n), np.zeros(n, np.int64)
+        _project_forward(*arrays, *camera, means2d, conics, depths, radii)
+        ctx.saved = (arrays, camera)
+        ctx.mark_non_differentiable(radii_t := torch.from_numpy(radii))
+        dtype = means.dtype
+        return (*(torch.from_numpy(x).to(dtype) for x in (means2d, conics, depths)), radii_t)
+
+    @staticmethod
+    def backward(ctx, g_means2d, g_conics, g_depths, _g_radii):
+        arrays, camera = ctx.saved
+        n = len(arrays[0])
+        d_means, d_quats, d_scales = np.zeros((n, 3)), np.zeros((n, 4)), np.zeros((n, 3))
+        _project_backward(*arrays, *camera, _np(g_means2d), _np(g_conics), _np(g_depths), d_means, d_quats, d_scales)
+        dtype = g_means2d.dtype
+        return (*(torch.from_numpy(x).to(dtype) for x in (d_means, d_quats, d_scales)), None, None, None, None)
+
+
+def project(means, quats, scales, viewmat, K, width: int, height: int):
+    """Return (means2d, conics, depths, radii) as rasterize.project computes them, differentiable in means, quats and
+    scales (not in viewmat or K: rasterize_native projects in torch when those need a gradient)."""
+    return _Project.apply(means, quats, scales, viewmat, K, width, height)

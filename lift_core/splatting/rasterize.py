@@ -19,12 +19,7 @@ from dataclasses import dataclass
 import torch
 
 from lift_core.cameras import quat_wxyz_to_rotmat
-
-ALPHA_MAX = 0.999
-ALPHA_MIN = 1.0 / 255.0
-T_MIN = 1e-4
-EPS_2D = 0.3
-NEAR = 0.01
+from lift_core.splatting.conventions import ALPHA_MAX, ALPHA_MIN, EPS_2D, NEAR, T_MIN
 
 
 @dataclass
@@ -284,9 +279,12 @@ def rasterize_native(means, quats, scales, opacities, colors, viewmat, K, width:
 
     ts = (settings or RasterSettings()).tile_size
     background = torch.zeros(3, dtype=means.dtype) if background is None else background
-    proj = project(means, quats, scales, opacities, viewmat, K, width, height)
+    if viewmat.requires_grad or K.requires_grad:          # the compiled projection has no camera gradient
+        proj = project(means, quats, scales, opacities, viewmat, K, width, height)
+    else:
+        proj = Projected(*native.project(means, quats, scales, viewmat, K, width, height), opacities)
     vis, x0, x1, y0, y1, tiles_x, tiles_y = tile_ranges(proj, width, height, ts)
-    bins = native.bin_tiles(vis, x0, x1, y0, y1, proj.depths.detach()[vis], tiles_x, tiles_y)
+    bins = native.bin_tiles(proj, vis, x0, x1, y0, y1, tiles_x, tiles_y, ts, width, height)
     premult, acc, depth_sum = native.composite(proj, colors, bins, width, height, ts, tiles_x)
     rgb = premult + (1.0 - acc)[..., None] * background
     depth = torch.where(acc > 0, depth_sum / acc.clamp_min(1e-10), torch.zeros_like(depth_sum))
