@@ -21,11 +21,12 @@ from prefect.transactions import CommitMode, transaction
 from pydantic import Field
 
 import lift_core
-from flows.lift import LiftOptions, RunOptions, lift
+from flows.lift import LiftOptions, RunOptions, flow_error, lift
 from lift_core.config import LiftConfig, with_overrides
 from lift_core.evaluation.datasets import DatasetError, read_scene, scene_folders
 from lift_core.evaluation.results import summarize, to_markdown, write_parquet
 from tasks.evaluation import SCENE, prepare_views, score_scene
+from tasks.progress import check_stop, run_stoppable
 from tasks.stages import PERSIST, in_workspace
 from tasks.workspace import StageRef, Workspace
 
@@ -54,6 +55,10 @@ def _versions() -> dict:
 @flow(name="evaluate-scene", log_prints=True)
 def evaluate_scene(dataset: str, folder: str, options: EvaluateOptions = EvaluateOptions()) -> dict:
     """Evaluate one scene folder of `dataset`; return its row (metrics before and after refinement, per view too)."""
+    return run_stoppable(_evaluate_scene, dataset, folder, options)
+
+
+def _evaluate_scene(dataset: str, folder: str, options: EvaluateOptions) -> dict:
     started = time.perf_counter()
     config = options.resolve()
     ws = Workspace.open(options.workspace)
@@ -107,7 +112,12 @@ def failed_row(dataset: str, scene: str, config: LiftConfig, error: str) -> dict
 def benchmark(dataset: str, root: str, scenes: list[str] | None = None,
               options: EvaluateOptions = EvaluateOptions(), workers: int = 1) -> dict:
     """Evaluate the scenes of a dataset root (all of them when `scenes` is empty), `workers` at a time; return
-    {"rows": [...], "summary": {...}} and write <out>/results.parquet and <out>/summary.md."""
+    {"rows": [...], "summary": {...}} and write <out>/results.parquet and <out>/summary.md. SIGTERM or SIGINT stops
+    the running scenes at their next step and writes no results; the run ends Cancelled."""
+    return run_stoppable(_benchmark, dataset, root, scenes, options, workers)
+
+
+def _benchmark(dataset: str, root: str, scenes: list[str] | None, options: EvaluateOptions, workers: int) -> dict:
     if not 1 <= workers <= MAX_WORKERS:
         raise ValueError(f"workers={workers}: must be between 1 and {MAX_WORKERS}")
     started = time.perf_counter()
@@ -125,16 +135,20 @@ def benchmark(dataset: str, root: str, scenes: list[str] | None = None,
             outcome[folder.name] = failed_row(dataset, folder.name, config, str(exc))
             continue
         while sum(not f.state.is_final() for f in running) >= workers:
+            check_stop()
             time.sleep(0.2)
         future = bound.submit(ws, dataset, str(folder.resolve()), scene_digest, config, options)
         outcome[folder.name] = future
         running.append(future)
     rows = []
+    for item in outcome.values():
+        if not isinstance(item, dict):
+            item.wait()
+    check_stop()                # a stopped benchmark writes no results: its unfinished scenes are not failures
     for name, item in outcome.items():
         if isinstance(item, dict):
             rows.append(item)
             continue
-        item.wait()
         state = item.state
         if state.is_completed():
             rows.append({**state.result(), "state": state.name})
@@ -165,5 +179,4 @@ def run_benchmark(dataset: str, root: str, scenes: list[str] | None, options: Ev
     state = flow_(dataset, root, scenes, options, workers, return_state=True)
     if state.is_completed():
         return state.result(), None
-    error = state.result(raise_on_failure=False)
-    return None, f"{type(error).__name__}: {error}" if isinstance(error, BaseException) else str(state.name)
+    return None, flow_error(state)

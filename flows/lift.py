@@ -22,6 +22,7 @@ from lift_core.config import LiftConfig, load_config, with_overrides
 from lift_core.images import read_input_image
 from lift_core.trajectory import Plan, plan_trajectory
 from tasks.outputs import export, render_video
+from tasks.progress import ProgressBar, run_stoppable
 from tasks.report import build_report, write_report
 from tasks.stages import (
     align,
@@ -35,6 +36,15 @@ from tasks.stages import (
     train,
 )
 from tasks.workspace import StageRef, Workspace
+
+
+def flow_error(state) -> str:
+    """What ended a flow run that did not complete: its exception, or its state's message (a Cancelled run's says
+    why)."""
+    if state.is_cancelled():
+        return f"{state.name}: {state.message}"
+    error = state.result(raise_on_failure=False)
+    return f"{type(error).__name__}: {error}" if isinstance(error, BaseException) else f"{state.name}: {state.message}"
 
 
 class RunOptions(BaseModel):
@@ -96,16 +106,23 @@ class StageLog:
 def generate_clips(log: StageLog, ws: Workspace, image: StageRef, plan: Plan, config: LiftConfig) -> list[StageRef]:
     """Generate every clip, level by level; a clip's anchor is its parent clip (level 1: the input image)."""
     done: dict[str, StageRef] = {}
+    progress = ProgressBar("clips", unit="clip")
     for level in plan.levels_of_clips():
         calls = [(ws, image, done[c.parent] if c.parent else image, c.id, plan, config) for c in level]
         for clip, ref in zip(level, log.run_parallel("clip", generate_clip, calls)):
             done[clip.id] = ref
+        progress(len(done), len(plan.clips))
     return [done[c.id] for c in plan.clips]
 
 
 @flow(name="lift", task_runner=ThreadPoolTaskRunner(max_workers=4), log_prints=True)
 def lift(image: str, options: LiftOptions = LiftOptions()) -> dict:
-    """Lift one image; return the run report (also written to <run folder>/report.json and report.md)."""
+    """Lift one image; return the run report (also written to <run folder>/report.json and report.md). SIGTERM or
+    SIGINT stops it at the running stages' next step, and the run ends Cancelled."""
+    return run_stoppable(_lift, image, options)
+
+
+def _lift(image: str, options: LiftOptions) -> dict:
     started = time.perf_counter()
     config = options.resolve()
     _, digest = read_input_image(image, config.input.min_side, config.input.max_side)
@@ -137,10 +154,10 @@ def lift(image: str, options: LiftOptions = LiftOptions()) -> dict:
 
 def run_lift(image: str, options: LiftOptions, workers: int | None = None) -> tuple[dict | None, str | None]:
     """Run the `lift` flow in this process (`workers` parallel tasks, default 4); return (its report, None), or
-    (None, the error) when a stage failed: the finished stages stay in the workspace for the next run."""
+    (None, the error) when a stage failed or a signal stopped it: the finished stages stay in the workspace for the
+    next run."""
     flow_ = lift.with_options(task_runner=ThreadPoolTaskRunner(max_workers=workers)) if workers else lift
     state = flow_(image, options, return_state=True)
     if state.is_completed():
         return state.result(), None
-    error = state.result(raise_on_failure=False)
-    return None, f"{type(error).__name__}: {error}" if isinstance(error, BaseException) else str(state.name)
+    return None, flow_error(state)

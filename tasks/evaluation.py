@@ -15,12 +15,13 @@ from pathlib import Path
 
 import cv2
 import numpy as np
-from prefect import task
+from prefect import get_run_logger, task
 
 from lift_core import pipeline
 from lift_core.config import LiftConfig
 from lift_core.evaluation import protocol
 from lift_core.evaluation.datasets import read_scene
+from tasks.progress import ProgressBar
 from tasks.stages import PERSIST, read_gaussians
 from tasks.workspace import StageCache, StageRef, Workspace
 
@@ -98,7 +99,8 @@ def score_scene(ws: Workspace, views: StageRef, gaussians: StageRef, config: Lif
     chosen, points = read_views(ws, views)
     g, _ = read_gaussians(ws, gaussians)
     background = torch.tensor(config.training.background, dtype=torch.float32)
-    return protocol.evaluate_views(g, pipeline.input_K(config), chosen, points, config.evaluation, background)
+    return protocol.evaluate_views(g, pipeline.input_K(config), chosen, points, config.evaluation, background,
+                                   ProgressBar("refinement", get_run_logger(), "step"))
 
 
 SCENE = StageCache(stage="scene", version="1", ready=_always_ready,

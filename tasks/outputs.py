@@ -31,7 +31,7 @@ def render_video(ws: Workspace, image: StageRef, gaussians: StageRef, registrati
     `frames` [F, H, W, 3] uint8 and `path` [F, 4, 4] (OpenCV c2w)."""
     key = RENDER.key(locals())
     (g, _), reg = read_gaussians(ws, gaussians), read_registration(ws, registration)
-    frames, path = pipeline.novel_view_video(g, reg, plan, config, ProgressBar("video", get_run_logger()))
+    frames, path = pipeline.novel_view_video(g, reg, plan, config, ProgressBar("video", get_run_logger(), "frame"))
     store, group = ws.store(), ws.group(image.image, "video", key)
     store.write_array(group, "frames", frames)
     store.write_array(group, "path", path)

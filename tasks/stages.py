@@ -23,7 +23,7 @@ from lift_core.matching.base import PairPointmaps, ViewChunk
 from lift_core.splatting.gaussians import PARAMS, Gaussians
 from lift_core.store import Store
 from lift_core.trajectory import Plan
-from tasks.progress import ProgressBar
+from tasks.progress import ProgressBar, check_stop
 from tasks.workspace import StageCache, StageRef, Workspace, digest
 
 # Every stage task persists its reference as JSON in the workspace's result storage (bound by `in_workspace`).
@@ -121,7 +121,9 @@ def generate_clip(ws: Workspace, image: StageRef, anchor: StageRef, clip_id: str
     store = ws.store()
     clip = plan.clip(clip_id)
     anchor_frame = _read(store, anchor, "image") if anchor.stage == "input" else _read(store, anchor, "frames")[-1]
-    frames, facts = pipeline.generate_clip(plan, clip, anchor_frame, config)
+    check_stop()
+    frames, facts = pipeline.generate_clip(plan, clip, anchor_frame, config,
+                                           ProgressBar(f"clip {clip.id}", get_run_logger(), "step"))
     group = ws.group(image.image, "clip", key)
     store.write_array(group, "frames", frames, attrs={"convention": "uint8 RGB [T, H, W, 3]", "views": list(clip.views)})
     store.mark_complete(group, clip=clip.id, **facts)
@@ -139,7 +141,7 @@ def estimate_depth(ws: Workspace, image: StageRef, clips: list[StageRef], plan: 
     """Monocular depth of every view; store `mono` [V, H, W] float32 with its kind (depth or disparity)."""
     key = DEPTH.key(locals())
     views = read_views(ws, image, clips, plan)
-    maps, facts = pipeline.estimate_depths(views, config.depth, ProgressBar("depth", get_run_logger()))
+    maps, facts = pipeline.estimate_depths(views, config.depth, ProgressBar("depth", get_run_logger(), "view"))
     group = ws.group(image.image, "mono-depth", key)
     ws.store().write_array(group, "mono", maps, chunks=(1,) + maps.shape[1:], attrs={"kind": facts["kind"]})
     ws.store().mark_complete(group, **facts)
@@ -166,7 +168,8 @@ def match_views(ws: Workspace, image: StageRef, clips: list[StageRef], plan: Pla
     key = MATCH.key(locals())
     views = read_views(ws, image, clips, plan)
     result, facts = pipeline.match_views(views, plan, config.matching, pipeline.input_K(config),
-                                         ProgressBar("matching", get_run_logger()))
+                                         ProgressBar("matching", get_run_logger(),
+                                                     "chunk" if config.matching.backend == "vggt" else "pair"))
     store, group = ws.store(), ws.group(image.image, "pointmaps", key)
     if facts.get("chunks"):
         arrays = {"chunk": np.concatenate([np.full(len(c.frames), k) for k, c in enumerate(result)]),

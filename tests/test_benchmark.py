@@ -21,7 +21,8 @@ from tests.processes import wait_for
 pytestmark = pytest.mark.slow
 REPO = Path(__file__).resolve().parent.parent
 FAST = ["--config", "tiny", "--set", "evaluation.refine_iterations=10", "--set", "evaluation.gt_views=2",
-        "--set", "input.width=96", "--set", "input.height=72"]
+        "--set", "input.width=96", "--set", "input.height=72", "--set", "training.vanilla_iterations=15",
+        "--set", "training.distortion_iterations=5"]
 
 
 def evaluate(root, ws, out, env, *extra):

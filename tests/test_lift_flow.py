@@ -1,5 +1,6 @@
 """The `lift` flow on the bundled photo with the `tiny` config: outputs, caching by content (task states asserted),
-recomputation of lost data, failures that keep earlier stages, a SIGKILL during training, two images at once."""
+recomputation of lost data, failures that keep earlier stages, SIGTERM and SIGINT during training, two images at
+once."""
 
 from __future__ import annotations
 
@@ -9,6 +10,7 @@ import shutil
 import signal
 import subprocess
 import sys
+import time
 from pathlib import Path
 
 import cv2
@@ -136,28 +138,43 @@ def _cli(*args, env=None):
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, start_new_session=True)
 
 
-def test_a_run_killed_during_training_resumes_and_reexecutes_only_the_unfinished_stages(tmp_path, photo, child_env):
+@pytest.mark.parametrize("signum", [signal.SIGTERM, signal.SIGINT], ids=["SIGTERM", "SIGINT"])
+def test_a_signal_during_training_stops_the_run_within_seconds_and_the_rerun_resumes(tmp_path, photo, child_env,
+                                                                                      signum):
+    """SIGTERM (how a Prefect worker, Docker or Kubernetes stops a run) and SIGINT (Ctrl-C) sent mid-training, stderr
+    to a file: progress lines for every stage that ran, the exit within 15 s with 128 + the signal's number, nothing
+    marked complete that was not, and a re-run that serves every earlier stage from the cache and resumes training
+    from the checkpoint the stop wrote."""
     ws, out = tmp_path / "ws", tmp_path / "run"
-    long_training = ["--set", "training.vanilla_iterations=60", "--set", "training.distortion_iterations=0",
-                     "--set", "training.checkpoint_every=5"]
-    proc = _cli("lift", photo, "--config", "tiny", "--workspace", ws, "--out", out, *long_training, "--json",
-                env=child_env)
-    wait_for(lambda: bool(list((ws / "checkpoints").glob("*.pt"))), 240, proc, "a training checkpoint")
-    os.killpg(proc.pid, signal.SIGKILL)
-    proc.wait()
-    assert list((ws / "checkpoints").glob("*.pt")) and not (out / "report.json").exists()
-    again = _cli("lift", photo, "--config", "tiny", "--workspace", ws, "--out", out, *long_training, "--json",
-                 env=child_env)
-    stdout, stderr = again.communicate(timeout=600)
-    assert again.returncode == 0, stderr[-3000:]
-    summary = json.loads(stdout.strip().splitlines()[-1])
-    before = [s for s in summary["stages"] if s not in ("training", "video", "export")]
-    assert all(summary["stages"][s] == "Cached" for s in before), summary["stages"]
-    assert summary["stages"]["training"] == "Completed"
-    report = json.loads((out / "report.json").read_text())
-    gaussians = report["training"]
-    assert gaussians["resumed_from"] is not None and gaussians["resumed_from"] >= 5
-    assert report["counts"]["iterations"] == 60
+    training = ["training.vanilla_iterations=40", "training.distortion_iterations=0", "training.checkpoint_every=1000"]
+    errors = tmp_path / "stderr.txt"
+    with open(errors, "w") as stderr:
+        proc = subprocess.Popen([sys.executable, "-m", "flows.cli", "lift", str(photo), "--config", "tiny",
+                                 "--workspace", str(ws), "--out", str(out), "--json",
+                                 *[a for o in training for a in ("--set", o)]],
+                                cwd=REPO, env=child_env, stdout=subprocess.PIPE, stderr=stderr, text=True,
+                                start_new_session=True)
+        wait_for(lambda: "training: " in errors.read_text(), 240, proc, "a training progress line")
+        sent = time.monotonic()
+        os.kill(proc.pid, signum)
+        stdout, _ = proc.communicate(timeout=60)
+        seconds = time.monotonic() - sent
+    lines = errors.read_text().splitlines()
+    assert seconds < 15, f"exited {seconds:.1f} s after the signal"
+    assert proc.returncode == 128 + signum, lines[-20:]
+    assert json.loads(stdout.strip().splitlines()[-1])["status"] == "stopped"
+    for stage in ("clips", "depth", "matching", "training"):
+        assert any(line.startswith(f"{stage}: ") and "/s" in line for line in lines), (stage, lines)
+    assert any(f"{signal.Signals(signum).name} received" in line for line in lines)
+    assert not (out / "report.json").exists() and list((ws / "checkpoints").glob("*.pt"))
+
+    state = run_lift(photo, ws, out, *training)
+    assert state.is_completed(), state.message
+    report = state.result()
+    states = stage_states(report)
+    assert all(states[s] == "Cached" for s in states if s not in ("training", "video", "export")), states
+    assert states["training"] == "Completed" and report["training"]["resumed_from"] >= 1
+    assert report["counts"]["iterations"] == 40
 
 
 def test_two_images_lifted_at_once_into_one_workspace_both_complete(tmp_path, photo, child_env):
@@ -165,7 +182,8 @@ def test_two_images_lifted_at_once_into_one_workspace_both_complete(tmp_path, ph
     cv2.imwrite(str(second), cv2.flip(cv2.imread(str(photo)), 1))
     ws = tmp_path / "ws"
     one_core_each = {**child_env, "OMP_NUM_THREADS": "1"}       # two processes on two cores: no oversubscription
-    procs = [_cli("lift", image, "--config", "tiny", "--workspace", ws, "--out", tmp_path / name, "--json",
+    quick = ["--set", "training.vanilla_iterations=10", "--set", "training.distortion_iterations=0"]
+    procs = [_cli("lift", image, "--config", "tiny", "--workspace", ws, "--out", tmp_path / name, "--json", *quick,
                   env=one_core_each)
              for image, name in ((photo, "a"), (second, "b"))]
     results = [p.communicate(timeout=600) for p in procs]

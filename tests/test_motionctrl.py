@@ -179,6 +179,30 @@ def test_unet_is_conditioned_on_motionctrls_fps_id_not_diffusers_fps_minus_one()
     assert seen and all(torch.allclose(ids, torch.tensor([10.0, 100.0, 0.1])) for ids in seen for ids in ids)
 
 
+def test_each_denoising_step_is_reported_and_a_raising_callback_stops_the_clip():
+    pipe = tiny_pipeline()
+    add_camera_control(pipe.unet)
+    settings = SETTINGS.model_copy(update={"steps": 3})
+    steps, calls = [], []
+    pipe.unet.register_forward_pre_hook(lambda m, a: calls.append(1))
+    frames = MotionCtrlGenerator(pipe, settings).generate(
+        clip_request(PLAN, PLAN.clip("left/up"), ANCHOR, np.eye(3), seed=5, on_step=lambda k, n: steps.append((k, n))))
+    assert steps == [(1, 3), (2, 3), (3, 3)] and frames.shape == (4, 70, 130, 3)
+    assert pipe.unet._motionctrl_camera.rt is None
+
+    class Stop(Exception):
+        pass
+
+    def stop_after_one(k, n):
+        raise Stop
+
+    calls.clear()
+    with pytest.raises(Stop):
+        MotionCtrlGenerator(pipe, settings).generate(
+            clip_request(PLAN, PLAN.clip("left/up"), ANCHOR, np.eye(3), seed=5, on_step=stop_after_one))
+    assert len(calls) == 1 and pipe.unet._motionctrl_camera.rt is None      # one UNet call, the camera cleared
+
+
 def test_generation_size_follows_the_anchor_rounded_to_64_and_refuses_another_aspect():
     assert generation_size((768, 1024), SETTINGS) == (1024, 768)
     assert generation_size((683, 1024), SETTINGS) == (1024, 640)          # MotionCtrl's "not divisible by 64" resize

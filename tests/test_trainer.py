@@ -164,6 +164,33 @@ def test_a_killed_run_resumes_from_its_checkpoint(tmp_path):
     assert second.step == 50
 
 
+def test_a_run_stopped_through_its_progress_callback_checkpoints_that_step_and_resumes_equal(tmp_path):
+    """A callback that raises (a stop request) leaves a checkpoint of the step it was called at, after that step's
+    densification; the resumed run ends where an uninterrupted one does."""
+    settings = SETTINGS.model_copy(update={"vanilla_iterations": 25, "distortion_iterations": 0,
+                                           "checkpoint_every": 1000})
+
+    class Stop(Exception):
+        pass
+
+    def stop_at_12(step, total, terms):
+        if step == 12:
+            raise Stop
+
+    gaussians, view = tiny_problem()
+    reference, _ = Trainer(gaussians, [view], settings, 4.0).train()
+    ckpt = tmp_path / "train.pt"
+    gaussians, view = tiny_problem()
+    with pytest.raises(Stop):
+        Trainer(gaussians, [view], settings, 4.0, checkpoint=ckpt, progress=stop_at_12).train()
+    gaussians, view = tiny_problem()
+    resumed = Trainer(gaussians, [view], settings, 4.0, checkpoint=ckpt)
+    assert resumed.log["resumed_from"] == 12
+    result, _ = resumed.train()
+    assert len(result) == len(reference)
+    torch.testing.assert_close(result.means, reference.means, rtol=1e-5, atol=1e-6)
+
+
 def test_nan_loss_is_skipped_not_applied():
     gaussians, view = tiny_problem()
     broken = View(view.image * float("nan"), view.c2w, view.K)

@@ -35,3 +35,6 @@ def main(argv: list[str] | None = None) -> int:
     except (ConfigError, UsageError, FileNotFoundError, ValueError, RuntimeError) as exc:
         print(f"lift3d {args.command}: error: {exc}", file=sys.stderr)
         return 2
+    except KeyboardInterrupt:                 # a second Ctrl-C: stopped at once
+        print(f"lift3d {args.command}: interrupted; finished stages are kept", file=sys.stderr)
+        return 130

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import sys
 
 from lift_core.config import LiftConfig, TrajectorySettings, load_config, validate_settings, with_overrides
 
@@ -38,3 +39,16 @@ def refuse_unmet(config: LiftConfig) -> None:
     unmet = unmet_requirements(config)
     if unmet:
         raise UsageError("this configuration cannot run here:\n  " + "\n  ".join(unmet))
+
+
+def stopped(command: str, error: str | None, as_json: bool) -> int | None:
+    """When a signal stopped the flow just run (tasks.progress): say so and return the exit code, 128 + the signal's
+    number (143 for SIGTERM, 130 for SIGINT); else None."""
+    from tasks.progress import stop_signal
+
+    signum = stop_signal()
+    if signum is None:
+        return None
+    print(f"lift3d {command}: {error}", file=sys.stderr)
+    emit({"status": "stopped", "error": error}, as_json)
+    return 128 + signum

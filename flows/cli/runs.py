@@ -6,12 +6,13 @@ import json
 import sys
 from pathlib import Path
 
-from flows.cli.common import UsageError, config_of, emit, refuse_unmet
+from flows.cli.common import UsageError, config_of, emit, refuse_unmet, stopped
 from lift_core.config import validate_settings
 
 
 def cmd_lift(args) -> int:
-    """Lift one image with the `lift` flow; exit 0 when every stage finished, 1 when a stage failed, 2 on bad input."""
+    """Lift one image with the `lift` flow; exit 0 when every stage finished, 1 when a stage failed, 2 on bad input,
+    128 + the signal's number when SIGTERM (143) or SIGINT (130) stopped it."""
     from lift_core.images import read_input_image
 
     config = config_of(args)
@@ -21,6 +22,8 @@ def cmd_lift(args) -> int:
 
     options = LiftOptions(config=args.config, set=args.set or [], workspace=args.workspace, out=args.out)
     report, error = run_lift(args.image, options, args.workers)
+    if report is None and (code := stopped("lift", error, args.json)) is not None:
+        return code
     if report is None:
         print(f"lift3d lift: the run failed: {error}", file=sys.stderr)
         print("lift3d lift: finished stages are kept in the workspace; run the same command again to resume",
@@ -36,7 +39,8 @@ def cmd_lift(args) -> int:
 
 
 def cmd_evaluate(args) -> int:
-    """Run the `benchmark` flow; print one JSON line per scene row, then the summary (exit 1 if a scene failed)."""
+    """Run the `benchmark` flow; print one JSON line per scene row, then the summary (exit 1 if a scene failed,
+    128 + the signal's number when SIGTERM or SIGINT stopped it)."""
     from lift_core.evaluation.datasets import scene_folders, scene_list
 
     config = config_of(args)
@@ -53,6 +57,8 @@ def cmd_evaluate(args) -> int:
     options = EvaluateOptions(config=args.config, set=args.set or [], workspace=args.workspace, out=args.out)
     result, error = run_benchmark(args.dataset, str(Path(args.root).resolve()), scenes, options, args.workers,
                                   args.dask)
+    if result is None and (code := stopped("evaluate", error, args.json)) is not None:
+        return code
     if result is None:
         print(f"lift3d evaluate: the benchmark failed: {error}", file=sys.stderr)
         emit({"status": "failed", "error": error}, args.json)

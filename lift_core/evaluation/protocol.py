@@ -18,6 +18,7 @@
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 from dataclasses import dataclass
 
 import numpy as np
@@ -183,11 +184,12 @@ def median_depth(g: Gaussians, w2c: np.ndarray | None = None) -> float:
 
 
 def refine_pose(g: Gaussians, target: torch.Tensor, K: np.ndarray, c2w_rec: np.ndarray, settings: EvaluationSettings,
-                background: torch.Tensor, depth_unit: float) -> tuple[np.ndarray, dict]:
+                background: torch.Tensor, depth_unit: float,
+                on_step: Callable[[], None] | None = None) -> tuple[np.ndarray, dict]:
     """Refine a ground-truth pose c2w_rec [4, 4] (reconstruction frame) of the image `target` [H, W, 3] in [0, 1]
     (intrinsics K) against the frozen Gaussians; return (the best pose seen, {"l1_start", "l1_best", "best_step",
     "iterations"}). Translation steps are `depth_unit` (a median depth of the Gaussians, `median_depth`) times the
-    learning rate."""
+    learning rate. `on_step` is called after each step."""
     H, W = target.shape[:2]
     w2c0 = _tensor(c2w_to_w2c(c2w_rec))
     centre = _tensor(c2w_rec[:3, 3])
@@ -222,6 +224,8 @@ def refine_pose(g: Gaussians, target: torch.Tensor, K: np.ndarray, c2w_rec: np.n
         optimizer.zero_grad()
         loss.backward()
         optimizer.step()
+        if on_step is not None:
+            on_step()
     return best[1], {"l1_start": start, "l1_best": best[0], "best_step": best[2], "iterations": T}
 
 
@@ -238,18 +242,26 @@ def score_view(g: Gaussians, view: EvalView, c2w_rec: np.ndarray, background: to
 
 
 def evaluate_views(g: Gaussians, K_rec: np.ndarray, views: list[EvalView], points: np.ndarray | None,
-                   settings: EvaluationSettings, background: torch.Tensor) -> dict:
+                   settings: EvaluationSettings, background: torch.Tensor,
+                   progress: Callable[[int, int], None] | None = None) -> dict:
     """Run steps 3-5 on views[0] (input) and views[1:] (ground truth); return the scene's scores: per view and
-    means, before (`*_before`) and after refinement."""
+    means, before (`*_before`) and after refinement. `progress` gets (refinement steps done, total)."""
     scale, source = estimate_scale(g, K_rec, views, points, settings, background)
     lpips = lpips_models(settings.lpips_nets)
     per_view = []
     depth_unit = median_depth(g)
+    total, done = settings.refine_iterations * (len(views) - 1), [0]
+
+    def on_step():
+        done[0] += 1
+        if progress is not None:
+            progress(done[0], total)
+
     for view in views[1:]:
         start = to_reconstruction(view.c2w, views[0].c2w, scale)
         before = score_view(g, view, start, background, lpips)
         target = torch.from_numpy(view.image).float() / 255.0
-        refined, log = refine_pose(g, target, view.K, start, settings, background, depth_unit) \
+        refined, log = refine_pose(g, target, view.K, start, settings, background, depth_unit, on_step) \
             if settings.refine_iterations > 0 else (start, {"best_step": 0})
         after = score_view(g, view, refined, background, lpips)
         moved = np.linalg.norm(refined[:3, 3] - start[:3, 3]) * scale

@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 from collections.abc import Callable
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import Protocol
 
 import numpy as np
@@ -22,6 +22,8 @@ class ClipRequest:
     stamps: [T, 2] the frames' (t_i, t_j) stamps.
     seed: the clip's seed.
     clip_id: the plan's id of the clip ("left", "left/up", ...), for generators that read clips from disk.
+    on_step: called with (done, total) after each step of a generator that works in steps (denoising); it may raise
+        to stop the clip.
     """
 
     anchor: np.ndarray
@@ -31,6 +33,7 @@ class ClipRequest:
     stamps: np.ndarray
     seed: int
     clip_id: str = ""
+    on_step: Callable[[int, int], None] | None = field(default=None, compare=False)
 
 
 class FrameGenerator(Protocol):
@@ -42,7 +45,8 @@ class FrameGenerator(Protocol):
     def generate(self, request: ClipRequest) -> np.ndarray: ...
 
 
-def clip_request(plan: Plan, clip: Clip, anchor: np.ndarray, K: np.ndarray, seed: int) -> ClipRequest:
+def clip_request(plan: Plan, clip: Clip, anchor: np.ndarray, K: np.ndarray, seed: int,
+                 on_step: Callable[[int, int], None] | None = None) -> ClipRequest:
     """Return the request for `clip` of `plan`; the clip seed is derived from `seed` and the clip's position."""
     index = plan.clips.index(clip)
     return ClipRequest(
@@ -53,14 +57,15 @@ def clip_request(plan: Plan, clip: Clip, anchor: np.ndarray, K: np.ndarray, seed
         stamps=plan.stamps[list(clip.views)],
         seed=int(np.random.SeedSequence([seed, index]).generate_state(1)[0]),
         clip_id=clip.id,
+        on_step=on_step,
     )
 
 
 def generate_checked(generator: FrameGenerator, plan: Plan, clip: Clip, anchor: np.ndarray, K: np.ndarray,
-                     seed: int) -> np.ndarray:
+                     seed: int, on_step: Callable[[int, int], None] | None = None) -> np.ndarray:
     """Return `generator`'s frames [T, H, W, 3] uint8 of `clip` from `anchor`; raise RuntimeError if it returned
     another shape or dtype."""
-    frames = generator.generate(clip_request(plan, clip, anchor, K, seed))
+    frames = generator.generate(clip_request(plan, clip, anchor, K, seed, on_step))
     expected = (len(clip.views),) + anchor.shape
     if frames.shape != expected or frames.dtype != np.uint8:
         raise RuntimeError(f"generator {generator.name!r} returned {frames.shape} {frames.dtype} for clip "

@@ -383,12 +383,18 @@ class MotionCtrlGenerator:
         rt = torch.from_numpy(motionctrl_rt(request.c2w, s.speed))[None].to(s.device)
         camera = self.pipe.unet._motionctrl_camera
         camera.rt = rt
+
+        def step_end(pipe, step, timestep, tensors):
+            request.on_step(step + 1, s.steps)
+            return tensors
+
         try:
             frames = self.pipe(
                 image, height=image.height, width=image.width, num_frames=T, num_inference_steps=s.steps,
                 min_guidance_scale=s.min_guidance, max_guidance_scale=s.max_guidance, fps=s.fps + 1,
                 motion_bucket_id=s.motion_bucket_id, noise_aug_strength=s.cond_aug, decode_chunk_size=s.decode_chunk,
                 generator=torch.Generator(device="cpu").manual_seed(request.seed), output_type="np",
+                callback_on_step_end=step_end if request.on_step is not None else None,
             ).frames[0]
         finally:
             camera.rt = None

@@ -57,8 +57,10 @@ class Matcher(Protocol):
     name: str
     weight_free: bool
 
-    def match(self, images: np.ndarray, pairs: Sequence[tuple[int, int]]) -> list[PairPointmaps]:
-        """Match `pairs` of `images` [N, H, W, 3] uint8; return one PairPointmaps per pair, in order."""
+    def match(self, images: np.ndarray, pairs: Sequence[tuple[int, int]],
+              on_pair: Callable[[int, int], None] | None = None) -> list[PairPointmaps]:
+        """Match `pairs` of `images` [N, H, W, 3] uint8; return one PairPointmaps per pair, in order. `on_pair(i, j)`
+        follows the network (or flow) work of each pair (progress; it may raise to stop)."""
         ...
 
 
@@ -156,15 +158,13 @@ def check_pairs(pairs: Sequence[tuple[int, int]], num_images: int) -> list[tuple
 
 
 def run_matcher(matcher: Matcher, images, pairs, on_pair: Callable[[int, int], None] | None = None) -> list[PairPointmaps]:
-    """Validate input and run `matcher` on `pairs`; return its pointmaps (checked for shape and order)."""
+    """Validate input and run `matcher` on `pairs` (`on_pair(i, j)` after each); return its pointmaps (checked for
+    shape and order)."""
     images = check_images(images)
     pairs = check_pairs(pairs, len(images))
-    results = matcher.match(images, pairs)
+    results = matcher.match(images, pairs, on_pair=on_pair)
     if [(r.i, r.j) for r in results] != pairs:
         raise RuntimeError(f"matcher {matcher.name!r} returned pairs out of order")
-    if on_pair is not None:
-        for r in results:
-            on_pair(r.i, r.j)
     return results
 
 

@@ -14,7 +14,7 @@ heuristic.
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 
 import cv2
@@ -202,9 +202,11 @@ class FlowMatcher:
         err_bwd = np.linalg.norm(bwd + _sample(fwd, grid + bwd), axis=-1)
         return _PairFlow(fwd, bwd, err_fwd, err_bwd, F, inliers)
 
-    def match(self, images: np.ndarray, pairs: Sequence[tuple[int, int]], K: np.ndarray | None = None,
+    def match(self, images: np.ndarray, pairs: Sequence[tuple[int, int]],
+              on_pair: Callable[[int, int], None] | None = None, K: np.ndarray | None = None,
               w2c: np.ndarray | None = None) -> list[PairPointmaps]:
-        """Match `pairs` of `images` (see the Matcher protocol). With known cameras (K [3, 3] at the images' size and
+        """Match `pairs` of `images` (see the Matcher protocol; `on_pair` follows each pair's flow). With known
+        cameras (K [3, 3] at the images' size and
         world-to-camera w2c [N, 4, 4], both or neither), each pair's geometry is the true relative pose and the
         pointmaps are at the cameras' metric scale; otherwise the essential matrix gives it at unit baseline."""
         if (K is None) != (w2c is None):
@@ -225,7 +227,11 @@ class FlowMatcher:
         dis.setPatchStride(2)
         dis.setGradientDescentIterations(25)
         dis.setVariationalRefinementIterations(10)
-        flows = [self._flows(gray[i], gray[j], sift, dis) for i, j in pairs]
+        flows = []
+        for i, j in pairs:
+            flows.append(self._flows(gray[i], gray[j], sift, dis))
+            if on_pair is not None:
+                on_pair(i, j)
 
         if K is not None:
             focal, source = float(K[0, 0]) * scale_to_small, "known cameras"

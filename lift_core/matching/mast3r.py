@@ -24,7 +24,7 @@ from __future__ import annotations
 
 import ast
 import math
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from pathlib import Path
 
 import numpy as np
@@ -151,7 +151,8 @@ class Mast3rMatcher:
         self.pointmap_size = settings.pointmap_size
         self.min_conf = default_min_conf() if settings.min_conf is None else settings.min_conf
 
-    def match(self, images: np.ndarray, pairs: Sequence[tuple[int, int]]) -> list[PairPointmaps]:
+    def match(self, images: np.ndarray, pairs: Sequence[tuple[int, int]],
+              on_pair: Callable[[int, int], None] | None = None) -> list[PairPointmaps]:
         from dust3r.inference import inference
 
         H, W = images.shape[1:3]
@@ -170,4 +171,6 @@ class Mast3rMatcher:
                 maps.append((np.where(inside[..., None], pts, 0.0).astype(np.float32),
                              np.where(inside, conf, 0.0).astype(np.float32)))
             out.append(PairPointmaps(i, j, maps[0][0], maps[1][0], maps[0][1], maps[1][1]))
+            if on_pair is not None:
+                on_pair(i, j)
         return out

@@ -40,7 +40,8 @@ class OracleMatcher:
             pts = pts + self.noise * d[..., None] * rng.normal(size=pts.shape)
         return pts, (d > 0).astype(np.float32)
 
-    def match(self, images: np.ndarray, pairs: Sequence[tuple[int, int]]) -> list[PairPointmaps]:
+    def match(self, images: np.ndarray, pairs: Sequence[tuple[int, int]],
+              on_pair: Callable[[int, int], None] | None = None) -> list[PairPointmaps]:
         out = []
         for i, j in pairs:
             rng = np.random.default_rng([self.seed, i, j])
@@ -50,6 +51,8 @@ class OracleMatcher:
             j_to_i = c2w_to_w2c(self.c2w[i]) @ self.c2w[j]
             pj_in_i = pj @ j_to_i[:3, :3].T + j_to_i[:3, 3]
             out.append(PairPointmaps(i, j, (pi / scale).astype(np.float32), (pj_in_i / scale).astype(np.float32), ci, cj))
+            if on_pair is not None:
+                on_pair(i, j)
         return out
 
     def match_chunks(self, images: np.ndarray, chunks: Sequence[Sequence[int]],

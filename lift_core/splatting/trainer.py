@@ -327,8 +327,6 @@ class Trainer:
             if self.step % s.eval_every == 0 or self.step == total:
                 self.log["eval"].append({"step": self.step, "seconds": round(time.perf_counter() - self.started, 1),
                                          **self.evaluate()})
-            if self.progress is not None:
-                self.progress(self.step, total, terms)
             if max_seconds is not None and time.perf_counter() - self.started > max_seconds:
                 self.log["stopped_early_at"] = self.step     # before densifying: the model returned is a settled one
                 break
@@ -339,6 +337,12 @@ class Trainer:
                     self.g.sh_degree += 1
             if self.step % s.checkpoint_every == 0:
                 self.save()
+            if self.progress is not None:
+                try:
+                    self.progress(self.step, total, terms)
+                except BaseException:      # stopped through the callback: the next run resumes from this step
+                    self.save()
+                    raise
         self.save()
         canonical = Gaussians(*(getattr(self.g, n).detach().to("cpu", copy=True) for n in PARAMS),
                               sh_degree=self.g.sh_degree)
