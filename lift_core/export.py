@@ -16,7 +16,7 @@ import trimesh
 from lift_core.alignment import Registration
 from lift_core.cameras import c2w_to_nerfstudio, interpolate_pose, intrinsics, nerfstudio_to_c2w, scale_intrinsics
 from lift_core.config import LiftConfig
-from lift_core.evaluation.colmap import write_colmap_text
+from lift_core.evaluation.colmap import ColmapPoints, write_colmap_text
 from lift_core.splatting.gaussians import Gaussians, load_ply, save_ply, save_splat
 from lift_core.splatting.render import View, render_view
 from lift_core.trajectory import Plan, plan_trajectory
@@ -29,13 +29,47 @@ def frame_intrinsics(registration: Registration, width: int, height: int) -> np.
 
 
 def write_transforms_json(path: str | Path, names: list[str], c2w: np.ndarray, K: np.ndarray, width: int,
-                          height: int) -> None:
-    """Write a nerfstudio transforms.json (OpenGL camera axes, one shared PINHOLE camera) for c2w [N, 4, 4]."""
+                          height: int, ply: str | None = None) -> None:
+    """Write a nerfstudio transforms.json (OpenGL camera axes, one shared camera without distortion) for c2w
+    [N, 4, 4]; `ply` names the point cloud (relative to the file's folder, nerfstudio's `ply_file_path`, which
+    splatfacto starts from)."""
     frames = [{"file_path": name, "transform_matrix": c2w_to_nerfstudio(c).tolist()} for name, c in zip(names, c2w)]
     payload = {"camera_model": "OPENCV", "w": width, "h": height, "fl_x": float(K[0, 0]), "fl_y": float(K[1, 1]),
                "cx": float(K[0, 2]), "cy": float(K[1, 2]), "k1": 0.0, "k2": 0.0, "p1": 0.0, "p2": 0.0,
-               "frames": frames}
+               **({"ply_file_path": ply} if ply else {}), "frames": frames}
     Path(path).write_text(json.dumps(payload, indent=1))
+
+
+def point_tracks(registration: Registration, width: int, height: int, tolerance: float = 0.02) -> ColmapPoints:
+    """The registration's coloured points with tracks for frames of width x height: a point is observed in a view where
+    it projects onto a pointmap pixel whose registered depth agrees with its own to `tolerance` (relative), the depth
+    the matcher's pointmaps gave that view; the observation is that pixel's centre in frame pixels, and the error the
+    mean distance between the point's projections and its observations."""
+    h, w = registration.depth.shape[1:]
+    sx, sy = width / w, height / h
+    xyz = np.asarray(registration.points, np.float64)
+    images, points, xy, errors = [], [], [], []
+    for v, c2w in enumerate(registration.c2w):
+        w2c = np.linalg.inv(c2w)
+        cam = xyz @ w2c[:3, :3].T + w2c[:3, 3]
+        z = cam[:, 2]
+        with np.errstate(divide="ignore", invalid="ignore"):
+            u = registration.K[0, 0] * cam[:, 0] / z + registration.K[0, 2]
+            r = registration.K[1, 1] * cam[:, 1] / z + registration.K[1, 2]
+        ids = np.nonzero((z > 0) & (u >= 0) & (u < w) & (r >= 0) & (r < h))[0]
+        px, py = u[ids].astype(int), r[ids].astype(int)
+        d = registration.depth[v, py, px]
+        seen = (d > 0) & (np.abs(z[ids] - d) <= tolerance * z[ids])
+        ids, px, py = ids[seen], px[seen], py[seen]
+        obs = np.stack([(px + 0.5) * sx, (py + 0.5) * sy], -1)
+        images.append(np.full(len(ids), v))
+        points.append(ids)
+        xy.append(obs)
+        errors.append(np.hypot(u[ids] * sx - obs[:, 0], r[ids] * sy - obs[:, 1]))
+    image, point, xy, error = (np.concatenate(a) for a in (images, points, xy, errors))
+    count = np.bincount(point, minlength=len(xyz))
+    mean_error = np.bincount(point, weights=error, minlength=len(xyz)) / np.maximum(count, 1)
+    return ColmapPoints(xyz, np.asarray(registration.colours, np.uint8), mean_error, image, point, xy)
 
 
 def write_point_cloud(path: str | Path, points: np.ndarray, colours: np.ndarray) -> None:
@@ -140,8 +174,9 @@ def write_run_folder(root: str | Path, key: str, gaussians: Gaussians, video: np
         cv2.imwrite(str(root / name), cv2.cvtColor(view, cv2.COLOR_RGB2BGR))
     H, W = views.shape[1:3]
     K = frame_intrinsics(registration, W, H)
-    write_colmap_text(root / "sparse" / "0", [Path(n).name for n in names], registration.c2w, K, W, H)
-    write_transforms_json(root / "transforms.json", names, registration.c2w, K, W, H)
+    write_colmap_text(root / "sparse" / "0", [Path(n).name for n in names], registration.c2w, K, W, H,
+                      point_tracks(registration, W, H))
+    write_transforms_json(root / "transforms.json", names, registration.c2w, K, W, H, ply="points.ply")
     write_point_cloud(root / "points.ply", registration.points, registration.colours)
     previews = []
     if depth_previews > 0:

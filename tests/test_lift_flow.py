@@ -15,6 +15,7 @@ from pathlib import Path
 
 import cv2
 import numpy as np
+import pycolmap
 import pytest
 import torch
 from plyfile import PlyData
@@ -59,6 +60,9 @@ def test_first_run_executes_every_stage_and_writes_the_outputs(first):
     transforms = json.loads((out / "transforms.json").read_text())
     assert len(transforms["frames"]) == report["counts"]["views"] == 13
     assert (out / "sparse/0/images.txt").is_file() and len(list((out / "frames").glob("*.png"))) == 13
+    model = pycolmap.Reconstruction(str(out / "sparse/0"))           # COLMAP reads the registration's points
+    assert model.num_points3D() == PlyData.read(str(out / "points.ply"))["vertex"].count > 0
+    assert model.compute_mean_track_length() > 1.5 and transforms["ply_file_path"] == "points.ply"
     assert len(list((out / "depth").glob("*.png"))) == 2
     md = (out / "report.md").read_text()
     if not torch.cuda.is_available():

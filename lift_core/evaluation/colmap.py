@@ -175,7 +175,7 @@ def read_colmap(model_dir: str | Path) -> ColmapModel:
 
 def read_colmap_points(model_dir: str | Path) -> np.ndarray | None:
     """Return the model's 3-D points [M, 3] (points3D.txt or points3D.bin), or None when it has no points file or no
-    points (a model written by `write_colmap_text`)."""
+    points."""
     model_dir = Path(model_dir)
     text, binary = model_dir / "points3D.txt", model_dir / "points3D.bin"
     points = []
@@ -194,20 +194,56 @@ def read_colmap_points(model_dir: str | Path) -> np.ndarray | None:
     return np.asarray(points, dtype=np.float64).reshape(-1, 3) if points else None
 
 
-def write_colmap_text(model_dir: str | Path, names: list[str], c2w: np.ndarray, K: np.ndarray, width: int, height: int):
-    """Write a PINHOLE COLMAP text model (one camera per image, no points) for poses c2w [N, 4, 4] and K [N or 1, 3, 3]."""
+@dataclass
+class ColmapPoints:
+    """3-D points and their tracks for `write_colmap_text`.
+
+    xyz: [M, 3] world points; rgb: [M, 3] uint8; error: [M] mean reprojection error (pixels).
+    Observations, K of them: image [K] (0-based index into the model's images), point [K] (0-based index into xyz),
+    xy [K, 2] pixel position (COLMAP's convention: the top-left pixel's centre is (0.5, 0.5)).
+    """
+
+    xyz: np.ndarray
+    rgb: np.ndarray
+    error: np.ndarray
+    image: np.ndarray
+    point: np.ndarray
+    xy: np.ndarray
+
+
+def write_colmap_text(model_dir: str | Path, names: list[str], c2w: np.ndarray, K: np.ndarray, width: int, height: int,
+                      points: ColmapPoints | None = None):
+    """Write a PINHOLE COLMAP text model (one camera per image) for poses c2w [N, 4, 4] and K [N or 1, 3, 3], with
+    `points` and their tracks (each image's POINTS2D line lists its observations) or no points."""
     model_dir = Path(model_dir)
     model_dir.mkdir(parents=True, exist_ok=True)
     K = np.broadcast_to(np.asarray(K, dtype=np.float64), (len(names), 3, 3))
     cam_lines = ["# CAMERA_ID, MODEL, WIDTH, HEIGHT, PARAMS[]"]
-    img_lines = ["# IMAGE_ID, QW, QX, QY, QZ, TX, TY, TZ, CAMERA_ID, NAME", "# (no 2D points)"]
+    img_lines = ["# IMAGE_ID, QW, QX, QY, QZ, TX, TY, TZ, CAMERA_ID, NAME", "# POINTS2D[] as (X, Y, POINT3D_ID)"]
     qvec, tvec = c2w_to_colmap(np.asarray(c2w))
+    if points is not None:
+        order = np.lexsort((points.point, points.image))          # by image, then point
+        image, point, xy = points.image[order], points.point[order], points.xy[order]
+        starts = np.searchsorted(image, np.arange(len(names) + 1))
+        index_in_image = np.arange(len(image)) - starts[image]
     for i, name in enumerate(names, start=1):
         k = K[i - 1]
         cam_lines.append(f"{i} PINHOLE {width} {height} {k[0, 0]:.10f} {k[1, 1]:.10f} {k[0, 2]:.10f} {k[1, 2]:.10f}")
         q, t = qvec[i - 1], tvec[i - 1]
         img_lines.append(f"{i} " + " ".join(f"{x:.12f}" for x in (*q, *t)) + f" {i} {name}")
-        img_lines.append("")
+        if points is None:
+            img_lines.append("")
+            continue
+        lo, hi = starts[i - 1], starts[i]
+        img_lines.append(" ".join(f"{x:.3f} {y:.3f} {p + 1}" for (x, y), p in zip(xy[lo:hi], point[lo:hi])))
     (model_dir / "cameras.txt").write_text("\n".join(cam_lines) + "\n")
     (model_dir / "images.txt").write_text("\n".join(img_lines) + "\n")
-    (model_dir / "points3D.txt").write_text("# no points\n")
+    point_lines = ["# POINT3D_ID, X, Y, Z, R, G, B, ERROR, TRACK[] as (IMAGE_ID, POINT2D_IDX)"]
+    if points is not None:
+        by_point = np.lexsort((image, point))
+        track_starts = np.searchsorted(point[by_point], np.arange(len(points.xyz) + 1))
+        for p, (xyz, rgb, err) in enumerate(zip(points.xyz, points.rgb, points.error)):
+            track = by_point[track_starts[p]:track_starts[p + 1]]
+            fields = [f"{p + 1} {xyz[0]:.8f} {xyz[1]:.8f} {xyz[2]:.8f} {rgb[0]} {rgb[1]} {rgb[2]} {err:.6f}"]
+            point_lines.append(" ".join(fields + [f"{image[o] + 1} {index_in_image[o]}" for o in track]))
+    (model_dir / "points3D.txt").write_text("\n".join(point_lines) + "\n")
