@@ -23,7 +23,7 @@ from lift_core.images import read_input_image
 from lift_core.trajectory import Plan, plan_trajectory
 from tasks.outputs import export, render_video
 from tasks.progress import ProgressBar, run_stoppable
-from tasks.report import build_report, write_report
+from tasks.report import build_report, report_pictures, write_report
 from tasks.stages import (
     align,
     calibrate_depth,
@@ -81,15 +81,21 @@ class StageLog:
         self.total = total
         self.progress = create_progress_artifact(progress=0.0, key="lift-progress", description="stages finished")
 
-    def _advance(self, name: str, state, started: float) -> None:
-        self.rows.append({"stage": name, "state": state.name, "seconds": round(time.perf_counter() - started, 3)})
+    def _advance(self, name: str, state, started: float) -> StageRef:
+        """Record a finished stage: its state, this run's seconds and the seconds it took to compute (this run's
+        when it computed it, the computing run's when the cache served it); return its reference."""
+        ref = state.result()
+        seconds = round(time.perf_counter() - started, 3)
+        if state.name == "Completed":
+            self.ws.record_seconds(ref.key, seconds)
+        computed = seconds if state.name == "Completed" else self.ws.recorded_seconds(ref.key)
+        self.rows.append({"stage": name, "state": state.name, "seconds": seconds, "computed_seconds": computed})
         update_progress_artifact(self.progress, progress=100.0 * len(self.rows) / self.total)
+        return ref
 
     def run(self, name: str, stage_task, *args) -> StageRef:
         started = time.perf_counter()
-        state = in_workspace(stage_task, self.ws)(*args, return_state=True)
-        self._advance(name, state, started)
-        return state.result()
+        return self._advance(name, in_workspace(stage_task, self.ws)(*args, return_state=True), started)
 
     def run_parallel(self, name: str, stage_task, calls: list[tuple]) -> list[StageRef]:
         started = time.perf_counter()
@@ -98,8 +104,7 @@ class StageLog:
         results = []
         for args, future in zip(calls, futures):
             future.wait()
-            self._advance(f"{name} {args[3]}", future.state, started)
-            results.append(future.state.result())
+            results.append(self._advance(f"{name} {args[3]}", future.state, started))
         return results
 
 
@@ -148,7 +153,7 @@ def _lift(image: str, options: LiftOptions) -> dict:
     report = build_report({"source": Path(image).name, "digest": digest, **inp.facts}, config, plan.summary(),
                           log.rows, refs, training_log, ws.root, time.perf_counter() - started)
     report["out"] = str(out)
-    write_report(report, out)
+    write_report(report, out, report_pictures(ws, refs, plan, training_log))
     return report
 
 

@@ -15,7 +15,7 @@ from lift_core.config import LiftConfig
 from lift_core.export import write_run_folder
 from lift_core.trajectory import Plan
 from tasks.progress import ProgressBar
-from tasks.stages import PERSIST, _read, file_part, read_gaussians, read_registration, read_views, trajectory_parts
+from tasks.stages import PERSIST, file_part, read_array, read_gaussians, read_registration, read_views, trajectory_parts
 from tasks.workspace import StageCache, StageRef, Workspace
 
 RENDER = StageCache(stage="video", version="1",
@@ -62,7 +62,7 @@ def export(ws: Workspace, image: StageRef, clips: list[StageRef], registration: 
     key = EXPORT.key(locals())
     store = ws.store()
     (g, _), reg = read_gaussians(ws, gaussians), read_registration(ws, registration)
-    views, frames, depth = read_views(ws, image, clips, plan), _read(store, video, "frames"), _read(store, calibrated,
+    views, frames, depth = read_views(ws, image, clips, plan), read_array(store, video, "frames"), read_array(store, calibrated,
                                                                                                     "depth")
     files = write_run_folder(out, key, g, frames, config.output.video_fps, views, reg, depth,
                              config.output.depth_previews)

@@ -6,11 +6,11 @@ the work (and at least every 30 s) otherwise. The lines are written to the strea
 `log_prints` would turn a print into an INFO log record, which `PREFECT_LOGGING_LEVEL=WARNING` drops. A log line each
 quarter goes to the Prefect run's logs.
 
-Stopping: a flow whose body runs through `run_stoppable` turns the first SIGTERM (a Prefect worker cancelling, Docker or Kubernetes
-stopping a container) or SIGINT (Ctrl-C) into a stop request. Stage tasks run in worker threads that a signal does
-not reach, so every progress call checks the request and raises `StopRequested`: the running stage ends at its next
-step, unfinished and unmarked (training writes its checkpoint first), and the flow run ends Cancelled. A second signal
-goes to the handler that was there before (Prefect's, or Python's KeyboardInterrupt).
+Stopping: a flow whose body runs through `run_stoppable` turns the first SIGTERM (a Prefect worker cancelling,
+Docker or Kubernetes stopping a container) or SIGINT (Ctrl-C) into a stop request. Stage tasks run in worker threads
+that a signal does not reach, so every progress call checks the request and raises `StopRequested`: the running
+stage ends at its next step, unfinished and unmarked (training writes its checkpoint first), and the flow run ends
+Cancelled. A second signal goes to the handler that was there before (Prefect's, or Python's KeyboardInterrupt).
 """
 
 from __future__ import annotations

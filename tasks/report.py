@@ -1,14 +1,20 @@
-"""The run report of a lift: report.json and report.md in the run folder, and the same as Prefect artifacts (a table
-of stages and the markdown report). Every backend is named, and weight-free stand-ins are marked as such."""
+"""The run report of a lift: report.json, report.md, the self-contained report.html and contact-sheet.png in the run
+folder (lift_core.pictures), and the same as Prefect artifacts (a table of stages, the markdown report, links to the
+pictures). Every backend is named, and weight-free stand-ins are marked as such. A stage the cache served is shown
+with the seconds it took the run that computed it."""
 
 from __future__ import annotations
 
 import json
 from pathlib import Path
 
-from prefect.artifacts import create_markdown_artifact, create_table_artifact
+from prefect.artifacts import create_link_artifact, create_markdown_artifact, create_table_artifact
 
 from lift_core.config import LiftConfig
+from lift_core.pictures import ReportPictures, contact_sheet, path_renders, png_bytes, report_html
+from lift_core.trajectory import Plan
+from tasks.stages import read_array, read_registration
+from tasks.workspace import Workspace
 
 PAPER_BACKENDS = {"generation": "motionctrl", "matching": "mast3r", "depth": "Depth Anything V2 (onnx/transformers)"}
 
@@ -51,6 +57,31 @@ def build_report(image: dict, config: LiftConfig, plan: dict, stages: list[dict]
     }
 
 
+def report_pictures(ws: Workspace, refs: dict, plan: Plan, training_log: dict) -> ReportPictures:
+    """The arrays the pictures show, read from the workspace (`refs` as for build_report)."""
+    store = ws.store()
+    levels = {clip.id: k + 1 for k, level in enumerate(plan.levels_of_clips()) for clip in level}
+    clips = []
+    for ref in refs["clips"]:
+        frames = read_array(store, ref, "frames")
+        clips.append((ref.facts["clip"], levels[ref.facts["clip"]], frames[0], frames[-1]))
+    return ReportPictures(
+        input=read_array(store, refs["input"], "image"),
+        coarse_depth=read_registration(ws, refs["registration"]).depth[0],
+        calibrated_depth=read_array(store, refs["calibrated"], "depth")[0],
+        clips=clips, renders=path_renders(read_array(store, refs["video"], "frames")),
+        loss=training_log.get("loss", []), evals=training_log.get("eval", []))
+
+
+def stage_rows(report: dict) -> list[list]:
+    """[stage, state, seconds to compute, seconds this run] per stage (a cached stage: the computing run's time)."""
+    rows = []
+    for s in report["stages"]:
+        computed = s.get("computed_seconds")
+        rows.append([s["stage"], s["state"], "-" if computed is None else f"{computed:.2f}", f"{s['seconds']:.2f}"])
+    return rows
+
+
 def to_markdown(report: dict) -> str:
     """Return the report as markdown: backends (stand-ins marked), stages with states and times, counts, curves."""
     lines = [f"# Lift of {report['image']['source']}", "",
@@ -59,8 +90,8 @@ def to_markdown(report: dict) -> str:
     for name, row in report["backends"].items():
         stand_in = "**yes: not the paper's model**" if row.get("stand_in") else "no"
         lines.append(f"| {name} | {row['backend']} | {stand_in} | {row.get('paper', '')} |")
-    lines += ["", "## Stages", "", "| stage | state | seconds |", "|---|---|---|"]
-    lines += [f"| {s['stage']} | {s['state']} | {s['seconds']:.2f} |" for s in report["stages"]]
+    lines += ["", "## Stages", "", "| stage | state | seconds to compute | seconds this run |", "|---|---|---|---|"]
+    lines += ["| " + " | ".join(row) + " |" for row in stage_rows(report)]
     cal = report["calibration"]
     lines += ["", "## Depth calibration", "", f"{cal['views'] - cal['coarse_fallbacks']} of {cal['views']} views "
               f"calibrated in {cal['space']} space (median scale {cal['median_scale']}); {cal['coarse_fallbacks']} "
@@ -79,10 +110,20 @@ def to_markdown(report: dict) -> str:
     return "\n".join(lines) + "\n"
 
 
-def write_report(report: dict, out: Path) -> None:
-    """Write report.json and report.md into the run folder and publish them as Prefect artifacts."""
+def write_report(report: dict, out: Path, pictures: ReportPictures) -> None:
+    """Write report.json, report.md, report.html and contact-sheet.png into the run folder and publish them as
+    Prefect artifacts."""
     (out / "report.json").write_text(json.dumps(report, indent=1, default=float))
     markdown = to_markdown(report)
     (out / "report.md").write_text(markdown)
-    create_table_artifact(key="lift-stages", table=report["stages"], description="stages of the lift: state, seconds")
-    create_markdown_artifact(key="lift-report", markdown=markdown, description=f"lift of {report['image']['source']}")
+    (out / "contact-sheet.png").write_bytes(png_bytes(contact_sheet(pictures)))
+    (out / "report.html").write_text(report_html(report, pictures, stage_rows(report)))
+    source = report["image"]["source"]
+    create_table_artifact(key="lift-stages", table=report["stages"],
+                          description="stages of the lift: state, seconds this run, seconds to compute")
+    sheet = (out / "contact-sheet.png").as_uri()
+    create_markdown_artifact(key="lift-report", markdown=f"{markdown}\n![contact sheet]({sheet})\n",
+                             description=f"lift of {source}")
+    for key, name in (("lift-contact-sheet", "contact-sheet.png"), ("lift-report-html", "report.html")):
+        create_link_artifact(key=key, link=(out / name).as_uri(), link_text=name,
+                             description=f"{name} of the lift of {source}")

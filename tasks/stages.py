@@ -72,15 +72,16 @@ def _jsonable(value):
     return json.loads(json.dumps(value, default=float))
 
 
-def _read(store: Store, ref: StageRef, name: str) -> np.ndarray:
+def read_array(store: Store, ref: StageRef, name: str) -> np.ndarray:
+    """The array `name` of a stage's group."""
     return store.read_array(f"{ref.group}/{name}")[0]
 
 
 def read_views(ws: Workspace, image: StageRef, clips: list[StageRef], plan: Plan) -> np.ndarray:
     """All views [V, H, W, 3] uint8 in plan order: the input image and each clip's frames."""
     store = ws.store()
-    frames = {c.facts["clip"]: _read(store, c, "frames") for c in clips}
-    return pipeline.assemble_views(plan, _read(store, image, "image"), frames)
+    frames = {c.facts["clip"]: read_array(store, c, "frames") for c in clips}
+    return pipeline.assemble_views(plan, read_array(store, image, "image"), frames)
 
 
 # --- ingest -------------------------------------------------------------------------------------------------------
@@ -120,7 +121,8 @@ def generate_clip(ws: Workspace, image: StageRef, anchor: StageRef, clip_id: str
     key = GENERATE.key(locals())
     store = ws.store()
     clip = plan.clip(clip_id)
-    anchor_frame = _read(store, anchor, "image") if anchor.stage == "input" else _read(store, anchor, "frames")[-1]
+    anchor_frame = read_array(store, anchor, "image") if anchor.stage == "input" else \
+        read_array(store, anchor, "frames")[-1]
     check_stop()
     frames, facts = pipeline.generate_clip(plan, clip, anchor_frame, config,
                                            ProgressBar(f"clip {clip.id}", get_run_logger(), "step"))
@@ -188,11 +190,11 @@ def match_views(ws: Workspace, image: StageRef, clips: list[StageRef], plan: Pla
 def read_matches(ws: Workspace, ref: StageRef) -> list[PairPointmaps] | list[ViewChunk]:
     store = ws.store()
     if ref.facts.get("chunks"):
-        chunk = _read(store, ref, "chunk")
-        arrays = {n: _read(store, ref, n) for n in CHUNK_ARRAYS}
+        chunk = read_array(store, ref, "chunk")
+        arrays = {n: read_array(store, ref, n) for n in CHUNK_ARRAYS}
         return [ViewChunk(*(arrays[n][chunk == k] for n in CHUNK_ARRAYS)) for k in range(int(chunk.max()) + 1)]
-    pairs = _read(store, ref, "pairs")
-    arrays = {n: _read(store, ref, n) for n in PAIR_ARRAYS}
+    pairs = read_array(store, ref, "pairs")
+    arrays = {n: read_array(store, ref, n) for n in PAIR_ARRAYS}
     return [PairPointmaps(int(i), int(j), *(arrays[n][k] for n in PAIR_ARRAYS)) for k, (i, j) in enumerate(pairs)]
 
 
@@ -224,7 +226,7 @@ def align(ws: Workspace, image: StageRef, matches: StageRef, clips: list[StageRe
 
 def read_registration(ws: Workspace, ref: StageRef) -> Registration:
     store = ws.store()
-    arrays = {name: _read(store, ref, name) for name in REGISTRATION_ARRAYS}
+    arrays = {name: read_array(store, ref, name) for name in REGISTRATION_ARRAYS}
     return Registration(**arrays, log=store.group_attrs(ref.group).get("log", {}))
 
 
@@ -269,7 +271,7 @@ def train(ws: Workspace, image: StageRef, clips: list[StageRef], registration: S
     key = TRAIN.key(locals())
     logger = get_run_logger()
     views, reg = read_views(ws, image, clips, plan), read_registration(ws, registration)
-    depth = _read(ws.store(), calibrated, "depth")
+    depth = read_array(ws.store(), calibrated, "depth")
     lpips, warning = pipeline.training_lpips(config.training)
     if warning:
         logger.warning(warning)
@@ -293,6 +295,6 @@ def read_gaussians(ws: Workspace, ref: StageRef) -> tuple[Gaussians, dict]:
     import torch
 
     store = ws.store()
-    tensors = [torch.from_numpy(_read(store, ref, name)) for name in PARAMS]
+    tensors = [torch.from_numpy(read_array(store, ref, name)) for name in PARAMS]
     attrs = store.group_attrs(ref.group)
     return Gaussians(*tensors, sh_degree=int(attrs["sh_degree"])), attrs

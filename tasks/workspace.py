@@ -5,6 +5,7 @@ stage by the content of its inputs.
     <workspace>/results/       Prefect result storage: one JSON record per stage key (the cache survives a fresh
                                Prefect database and can live on shared storage)
     <workspace>/checkpoints/   training checkpoints, by stage key (a killed training resumes from them)
+    <workspace>/timings/       how long each stage key took to compute (the reports of cached re-runs show it)
 
 A stage's key is a digest of its stage name, its algorithm version, the keys of the references it reads and the digests
 of the settings sections it depends on, so equal inputs give equal keys on any machine, a changed setting changes the
@@ -59,6 +60,22 @@ class Workspace(BaseModel):
     @staticmethod
     def group(image: str, stage: str, key: str) -> str:
         return f"{Store.image_group(image)}/{stage}/{key}"
+
+    def record_seconds(self, key: str, seconds: float) -> None:
+        """Keep how long the stage of `key` took to compute (`timings/<key>.json`, written whole), for the reports
+        of the runs the cache serves it to."""
+        path = Path(self.root) / "timings" / f"{key}.json"
+        path.parent.mkdir(exist_ok=True)
+        tmp = path.with_suffix(f".{os.getpid()}.tmp")
+        tmp.write_text(json.dumps({"seconds": round(seconds, 3)}))
+        tmp.replace(path)
+
+    def recorded_seconds(self, key: str) -> float | None:
+        """How long the stage of `key` took when it was computed, or None when no run recorded it."""
+        try:
+            return float(json.loads((Path(self.root) / "timings" / f"{key}.json").read_text())["seconds"])
+        except (OSError, ValueError, KeyError):
+            return None
 
     def forget(self, key: str) -> None:
         """Drop the cached result record of `key` (its data is gone or incomplete, so it must be recomputed)."""

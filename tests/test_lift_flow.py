@@ -64,6 +64,11 @@ def test_first_run_executes_every_stage_and_writes_the_outputs(first):
     assert model.num_points3D() == PlyData.read(str(out / "points.ply"))["vertex"].count > 0
     assert model.compute_mean_track_length() > 1.5 and transforms["ply_file_path"] == "points.ply"
     assert len(list((out / "depth").glob("*.png"))) == 2
+    # the tiny plan's 4 clips are one level: a row of input, depths and curves, a row of clips, a row of 8 renders
+    sheet = cv2.imread(str(out / "contact-sheet.png"))
+    assert sheet.shape[0] == 6 + 3 * (120 + 18 + 6)
+    page = (out / "report.html").read_text()
+    assert page.count('src="data:image/png;base64,') == 1 + 2 + 4 + 8      # input, two depths, 4 clips, 8 renders
     md = (out / "report.md").read_text()
     if not torch.cuda.is_available():
         assert (report["training"]["device"], report["training"]["rasterizer"]) == ("cpu", "native")
@@ -96,6 +101,13 @@ def test_rerun_reports_every_stage_cached_and_rewrites_no_stored_array(first, ph
     state = run_lift(photo, first["ws"], first["out"])
     assert set(stage_states(state.result()).values()) == {"Cached"}
     assert before and stored() == before
+    # the report keeps the computing run's stage times beside the word Cached
+    computed = {row["stage"]: row["seconds"] for row in first["report"]["stages"]}
+    rows = state.result()["stages"]
+    assert all(row["computed_seconds"] == computed[row["stage"]] for row in rows)
+    training = next(row for row in rows if row["stage"] == "training")
+    md = (first["out"] / "report.md").read_text()
+    assert f"| training | Cached | {computed['training']:.2f} | {training['seconds']:.2f} |" in md
 
 
 def test_changing_a_training_setting_reruns_training_and_what_follows_only(first, photo):
