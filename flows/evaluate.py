@@ -4,7 +4,9 @@
   align, refine the ground-truth poses, score -> one row (also written to <out>/scenes/<scene>.json);
 - `benchmark`: a dataset root and a scene list -> `evaluate_scene` per scene, `workers` at a time, each scene cached
   as a whole (an interrupted benchmark runs only the scenes it had not finished), a failed scene recorded as a row with
-  its error while the others go on -> results.parquet, summary.md and Prefect table and markdown artifacts.
+  its error while the others go on -> results.parquet, summary.md, summary.html (each scene's row with its input,
+  ground-truth view and render side by side, from <out>/scenes/<scene>/comparison.png) and Prefect table and
+  markdown artifacts.
 """
 
 from __future__ import annotations
@@ -24,13 +26,14 @@ import lift_core
 from flows.lift import LiftOptions, RunOptions, flow_error, lift
 from lift_core.config import LiftConfig, with_overrides
 from lift_core.evaluation.datasets import DatasetError, read_scene, scene_folders
-from lift_core.evaluation.results import summarize, to_markdown, write_parquet
-from tasks.evaluation import SCENE, prepare_views, score_scene
+from lift_core.evaluation.results import summarize, to_html, to_markdown, write_parquet
+from tasks.evaluation import SCENE, prepare_views, score_scene, write_comparison
 from tasks.progress import check_stop, run_stoppable
 from tasks.stages import PERSIST, in_workspace
 from tasks.workspace import StageRef, Workspace
 
 MAX_WORKERS = 16
+COMPARISON = "comparison.png"     # per scene, in <out>/scenes/<scene>/: input | ground truth | render
 
 
 class EvaluateOptions(RunOptions):
@@ -75,6 +78,7 @@ def _evaluate_scene(dataset: str, folder: str, options: EvaluateOptions) -> dict
     gaussians = StageRef(stage="gaussians", key=key, image=digest, group=Workspace.group(digest, "gaussians", key))
     scored = time.perf_counter()
     scores = in_workspace(score_scene, ws)(ws, views, gaussians, with_overrides(config, focal))
+    write_comparison(ws, views, gaussians, scores, config, scene_out / COMPARISON)
     backends = report["backends"]
     row = {"dataset": dataset, "scene": scene.name, "config": config.name, "status": "ok", "error": None,
            **{k: v for k, v in scores.items() if k != "views"},
@@ -160,6 +164,9 @@ def _benchmark(dataset: str, root: str, scenes: list[str] | None, options: Evalu
     summary["parquet_rows"] = write_parquet(rows, out / "results.parquet")
     markdown = to_markdown(rows, summary)
     (out / "summary.md").write_text(markdown)
+    pictures = {r["scene"]: path.read_bytes() for r in rows
+                if (path := out / "scenes" / r["scene"] / COMPARISON).is_file() and r["status"] == "ok"}
+    (out / "summary.html").write_text(to_html(rows, summary, pictures))
     columns = ("dataset", "scene", "config", "status", "state", "psnr", "ssim", "lpips", "psnr_before", "error")
     create_table_artifact(key="benchmark-results", table=[{c: r.get(c) for c in columns} for r in rows],
                           description=f"{dataset}: one row per scene")

@@ -103,5 +103,18 @@ def score_scene(ws: Workspace, views: StageRef, gaussians: StageRef, config: Lif
                                    ProgressBar("refinement", get_run_logger(), "step"))
 
 
+def write_comparison(ws: Workspace, views: StageRef, gaussians: StageRef, scores: dict, config: LiftConfig,
+                     path: Path) -> None:
+    """Write the scene's comparison picture (input, first ground-truth view, render at its refined pose) as a PNG."""
+    import torch
+
+    chosen, _ = read_views(ws, views)
+    g, _ = read_gaussians(ws, gaussians)
+    background = torch.tensor(config.training.background, dtype=torch.float32)
+    picture = protocol.comparison(g, chosen, scores, background)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    cv2.imwrite(str(path), cv2.cvtColor(picture, cv2.COLOR_RGB2BGR))
+
+
 SCENE = StageCache(stage="scene", version="1", ready=_always_ready,
                    parts=lambda p: [p["kind"], p["scene_digest"], p["config"]])

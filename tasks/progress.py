@@ -26,7 +26,8 @@ from prefect.states import Cancelled
 _STOP = threading.Event()
 _SIGNALS = (signal.SIGTERM, signal.SIGINT)
 _received: list[int] = []          # the signal numbers that asked for the stop
-_depth = 0                         # stoppable flows running in this process (nested: subflows)
+_depth = 0                         # stoppable flows running in this process (nested: subflows, scene threads)
+_depth_lock = threading.Lock()
 
 
 class StopRequested(Exception):
@@ -49,10 +50,11 @@ def stop_on_signals():
     """Within: the first SIGTERM or SIGINT sets the stop request; a second runs the handler installed before. Only the
     main thread can install handlers (elsewhere this installs nothing). The outermost entry clears an old request."""
     global _depth
-    if _depth == 0:
-        _STOP.clear()
-        _received.clear()
-    _depth += 1
+    with _depth_lock:
+        if _depth == 0:
+            _STOP.clear()
+            _received.clear()
+        _depth += 1
     main = threading.current_thread() is threading.main_thread()
     previous = {s: signal.getsignal(s) for s in _SIGNALS} if main else {}
 
@@ -75,7 +77,8 @@ def stop_on_signals():
     try:
         yield
     finally:
-        _depth -= 1
+        with _depth_lock:
+            _depth -= 1
         for s, h in previous.items():
             if signal.getsignal(s) is handler:
                 signal.signal(s, h)

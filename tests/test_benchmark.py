@@ -11,6 +11,7 @@ import subprocess
 import sys
 from pathlib import Path
 
+import cv2
 import pyarrow.parquet as pq
 import pytest
 
@@ -75,6 +76,10 @@ def test_killed_benchmark_resumes_with_only_the_unfinished_scenes(dataset, tmp_p
     assert table.num_rows == 3 and sorted(table.column("scene").to_pylist()) == ["scene0", "scene1", "scene2"]
     assert summary["psnr"] == pytest.approx(sum(r["psnr"] for r in rows) / 3, abs=1e-3)
     assert "| synthetic | 3 |" in (out / "summary.md").read_text()
+    page = (out / "summary.html").read_text()          # each scene's input | ground truth | render, embedded
+    assert page.count('src="data:image/png;base64,') == 3
+    comparison = cv2.imread(str(out / "scenes" / "scene2" / "comparison.png"))
+    assert comparison.shape == (72, 3 * 96, 3) and comparison[:, 192:].std() > 5      # a rendered third, not blank
 
     # A fourth scene with a missing image: a failed row naming the file, the others cached, exit code 1.
     write_scene_folder(dataset / "broken", SceneSettings(seed=5), TrajectorySettings.model_validate("tiny"),

@@ -147,3 +147,21 @@ def test_the_refinement_unit_is_the_median_depth_of_what_lies_in_front_of_the_ca
     moved = np.eye(4)
     moved[2, 3] = 1.0                                                          # w2c: one unit further away
     assert P.median_depth(g, moved) == pytest.approx(float(torch.median(z)) + 1, rel=1e-6)
+
+
+def test_the_comparison_picture_renders_the_first_view_at_its_refined_pose(gaussians_and_K):
+    """Input | ground truth | render, the render at the refined pose the scores record (dataset frame)."""
+    g, K = gaussians_and_K
+    bg = torch.zeros(3)
+    off = make_c2w(axis_angle_to_rotmat([0, 1, 0], 0.03), [0.05, 0.0, 0.0])
+    with torch.no_grad():
+        rendered = render_pose(g, torch.from_numpy(np.linalg.inv(off)).float(), K, W, H, bg).rgb.clamp(0, 1)
+    gt_image = (rendered.numpy() * 255).round().astype(np.uint8)
+    base = make_c2w(axis_angle_to_rotmat([1, 0, 0], 0.2), [1.0, 2.0, 3.0])     # the dataset's input camera
+    inp = P.EvalView("in", np.full((H, W, 3), 7, np.uint8), base, K, None)
+    gt = P.EvalView("gt", gt_image, P.to_dataset(off, base, 2.0), K, None)
+    scores = {"scale": 2.0, "views": [{"c2w_refined": P.to_dataset(off, base, 2.0).tolist()}]}
+    picture = P.comparison(g, [inp, gt], scores, bg)
+    assert picture.shape == (H, 3 * W, 3)
+    assert np.all(picture[:, :W] == 7) and np.array_equal(picture[:, W:2 * W], gt_image)
+    assert np.abs(picture[:, 2 * W:].astype(int) - gt_image).max() <= 1 and gt_image.std() > 10

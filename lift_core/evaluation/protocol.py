@@ -276,3 +276,15 @@ def evaluate_views(g: Gaussians, K_rec: np.ndarray, views: list[EvalView], point
     return {**means, "scale": scale, "scale_source": source, "input_view": views[0].name,
             "gt_views": [v.name for v in views[1:]],
             "refined_lower": sum(r["l1"] < r["l1_before"] for r in per_view), "views": per_view}
+
+
+def comparison(g: Gaussians, views: list[EvalView], scores: dict, background: torch.Tensor) -> np.ndarray:
+    """Input view, first ground-truth view and the Gaussians rendered at that view's refined pose, side by side
+    ([H, 3 W, 3] uint8 at the ground-truth view's size; `scores` as evaluate_views returns them)."""
+    gt, first = views[1], scores["views"][0]
+    refined = to_reconstruction(np.asarray(first["c2w_refined"], np.float64), views[0].c2w, scores["scale"])
+    H, W = gt.image.shape[:2]
+    with torch.no_grad():
+        rgb = render_pose(g, _tensor(c2w_to_w2c(refined)), gt.K, W, H, background).rgb.clamp(0, 1)
+    render = (rgb.numpy() * 255.0).round().astype(np.uint8)
+    return np.concatenate([fit_to_size(views[0].image, W, H), gt.image, render], axis=1)

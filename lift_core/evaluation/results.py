@@ -1,4 +1,5 @@
-"""Benchmark results: rows (one per scene x config) to Parquet, the summary with means per dataset, and markdown.
+"""Benchmark results: rows (one per scene x config) to Parquet, the summary with means per dataset, markdown, and an
+HTML page with each scene's comparison picture.
 
 The Parquet file keeps one row per (dataset, scene, config): a new run replaces the rows it re-evaluated and keeps
 the others, so several configs or partial runs accumulate in one file (pandas, Polars and DuckDB read it).
@@ -6,6 +7,8 @@ the others, so several configs or partial runs accumulate in one file (pandas, P
 
 from __future__ import annotations
 
+import base64
+import html
 from pathlib import Path
 
 import numpy as np
@@ -75,3 +78,25 @@ def to_markdown(rows: list[dict], summary: dict) -> str:
         lines.append(f"| {d} | {m['scenes']} | {_cell(m['psnr'])} | {_cell(m['ssim'])} | {_cell(m['lpips'])} | "
                      f"{_cell(m['psnr_before'])} |")
     return "\n".join(lines) + "\n"
+
+
+def to_html(rows: list[dict], summary: dict, pictures: dict[str, bytes]) -> str:
+    """The per-scene table as one self-contained HTML page, each scene's row with its comparison picture (PNG bytes
+    by scene name: input, ground truth and render side by side) embedded."""
+    cols = ("psnr", "ssim", "lpips", "psnr_before", "l1_before", "l1")
+    head = "".join(f"<th>{c}</th>" for c in ("dataset", "scene", "config", "status", *cols,
+                                             "input | ground truth | render"))
+    body = []
+    for r in rows:
+        cells = [_cell(r.get(c)) for c in cols] if r["status"] == "ok" else [""] * len(cols)
+        status = r["status"] if r["status"] == "ok" else f"failed: {r.get('error', '')[:200]}"
+        picture = pictures.get(r["scene"])
+        image = (f'<img src="data:image/png;base64,{base64.b64encode(picture).decode()}" '
+                 f'alt="{html.escape(r["scene"])}: input, ground truth, render">') if picture else ""
+        body.append("<tr>" + "".join(f"<td>{html.escape(str(c))}</td>" for c in
+                                     (r["dataset"], r["scene"], r["config"], status, *cells)) + f"<td>{image}</td></tr>")
+    return ("<!doctype html><html><head><meta charset='utf-8'><title>Benchmark</title><style>"
+            "body{font-family:sans-serif;margin:2em}table{border-collapse:collapse}td,th{border:1px solid #ccc;"
+            "padding:2px 8px;font-size:13px}img{height:96px}</style></head><body><h1>Benchmark</h1>"
+            f"<p>{summary['scenes']} scenes, {summary['failed']} failed.</p><table><thead><tr>{head}</tr></thead>"
+            f"<tbody>{''.join(body)}</tbody></table></body></html>")
