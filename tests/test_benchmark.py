@@ -60,12 +60,18 @@ def test_killed_benchmark_resumes_with_only_the_unfinished_scenes(dataset, tmp_p
     proc.wait()
     assert not (out / "results.parquet").exists()
 
+    # The re-run also meets a fourth scene with a missing image: a failed row naming the file, exit code 1.
+    write_scene_folder(dataset / "broken", SceneSettings(seed=5), TrajectorySettings.model_validate("tiny"),
+                       RenderSettings(width=64, height=64))
+    (dataset / "broken" / "images" / "0004.png").unlink()
     code, lines = finish(evaluate(dataset, ws, out, child_env))
-    assert code == 0, lines
     rows, summary = lines[:-1], lines[-1]
+    assert code == 1 and summary["scenes"] == 4 and summary["failed"] == 1
+    broken = next(r for r in rows if r["scene"] == "broken")
+    assert broken["status"] == "failed" and "0004.png" in broken["error"]
+    rows = [r for r in rows if r["scene"] != "broken"]
     assert [r["scene"] for r in rows] == ["scene0", "scene1", "scene2"]
     assert [r["state"] for r in rows] == ["Cached", "Completed", "Completed"]
-    assert summary["scenes"] == 3 and summary["failed"] == 0
     for row in rows:
         assert row["status"] == "ok" and row["input_view"] and len(row["gt_views"]) == 2
         assert row["scale_source"] == "depth" and row["scale"] > 0
@@ -73,21 +79,10 @@ def test_killed_benchmark_resumes_with_only_the_unfinished_scenes(dataset, tmp_p
             assert view["l1"] <= view["l1_before"] + 1e-6
         assert 10 < row["psnr"] < 60 and 0 < row["ssim"] <= 1
     table = pq.read_table(out / "results.parquet")
-    assert table.num_rows == 3 and sorted(table.column("scene").to_pylist()) == ["scene0", "scene1", "scene2"]
+    assert table.num_rows == 4 and sorted(table.column("scene").to_pylist()) == ["broken", "scene0", "scene1", "scene2"]
     assert summary["psnr"] == pytest.approx(sum(r["psnr"] for r in rows) / 3, abs=1e-3)
-    assert "| synthetic | 3 |" in (out / "summary.md").read_text()
+    assert "| synthetic | 4 |" in (out / "summary.md").read_text()      # scenes counted, failed ones too
     page = (out / "summary.html").read_text()          # each scene's input | ground truth | render, embedded
     assert page.count('src="data:image/png;base64,') == 3
     comparison = cv2.imread(str(out / "scenes" / "scene2" / "comparison.png"))
     assert comparison.shape == (72, 3 * 96, 3) and comparison[:, 192:].std() > 5      # a rendered third, not blank
-
-    # A fourth scene with a missing image: a failed row naming the file, the others cached, exit code 1.
-    write_scene_folder(dataset / "broken", SceneSettings(seed=5), TrajectorySettings.model_validate("tiny"),
-                       RenderSettings(width=64, height=64))
-    (dataset / "broken" / "images" / "0004.png").unlink()
-    code, lines = finish(evaluate(dataset, ws, out, child_env))
-    rows = {r["scene"]: r for r in lines[:-1]}
-    assert code == 1 and lines[-1]["failed"] == 1 and lines[-1]["scenes"] == 4
-    assert rows["broken"]["status"] == "failed" and "0004.png" in rows["broken"]["error"]
-    assert all(rows[f"scene{i}"]["state"] == "Cached" for i in range(3))
-    assert pq.read_table(out / "results.parquet").num_rows == 4

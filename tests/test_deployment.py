@@ -59,7 +59,8 @@ def test_lift_and_benchmark_deployments_run_to_completion_on_a_server_with_a_pro
     port = free_port()
     api = f"http://127.0.0.1:{port}/api"
     env = {**os.environ, "PREFECT_HOME": str(tmp_path / "home"), "PREFECT_API_URL": api, "LIFT3D_REPO": str(REPO),
-           "PREFECT_SERVER_ANALYTICS_ENABLED": "false", "PREFECT_LOGGING_LEVEL": "WARNING"}
+           "PREFECT_SERVER_ANALYTICS_ENABLED": "false", "PREFECT_LOGGING_LEVEL": "WARNING",
+           "PREFECT_WORKER_QUERY_SECONDS": "2"}                  # the worker polls for scheduled runs every 2 s
     started = []
 
     def start(*args):
@@ -83,8 +84,8 @@ def test_lift_and_benchmark_deployments_run_to_completion_on_a_server_with_a_pro
         quick = ["training.vanilla_iterations=5", "training.distortion_iterations=5"]    # runs, not quality
         params = {"image": str(photo), "options": {"config": "tiny", "set": quick, "workspace": str(tmp_path / "ws"),
                                                    "out": str(out)}}
-        cli("deployment", "run", "lift/lift", "--params", json.dumps(params), "--watch", "--watch-timeout", "600",
-            timeout=660)
+        cli("deployment", "run", "lift/lift", "--params", json.dumps(params), "--watch", "--watch-interval", "1",
+            "--watch-timeout", "600", timeout=660)
         report = json.loads((out / "report.json").read_text())
         assert {row["state"] for row in report["stages"]} == {"Completed"}
         assert (out / "gaussians.ply").stat().st_size > 0 and report["config"] == "tiny"
@@ -97,8 +98,8 @@ def test_lift_and_benchmark_deployments_run_to_completion_on_a_server_with_a_pro
         params = {"dataset": "synthetic", "root": str(tmp_path / "data"),
                   "options": {"config": "tiny", "set": ["evaluation.refine_iterations=5", "evaluation.gt_views=2"],
                               "workspace": str(tmp_path / "ws"), "out": str(results)}}
-        cli("deployment", "run", "benchmark/benchmark", "--params", json.dumps(params), "--watch", "--watch-timeout",
-            "600", timeout=660)
+        cli("deployment", "run", "benchmark/benchmark", "--params", json.dumps(params), "--watch", "--watch-interval", "1",
+            "--watch-timeout", "600", timeout=660)
         rows = pq.read_table(results / "results.parquet").to_pylist()
         assert [(r["scene"], r["status"]) for r in rows] == [("s0", "ok")] and rows[0]["psnr"] > 10
     finally:

@@ -156,11 +156,11 @@ def _cli(*args, env=None):
 
 @pytest.mark.parametrize("signum", [signal.SIGTERM, signal.SIGINT], ids=["SIGTERM", "SIGINT"])
 def test_a_signal_during_training_stops_the_run_within_seconds_and_the_rerun_resumes(tmp_path, photo, child_env,
-                                                                                      signum):
+                                                                                      signum, capsys):
     """SIGTERM (how a Prefect worker, Docker or Kubernetes stops a run) and SIGINT (Ctrl-C) sent mid-training, stderr
     to a file: progress lines for every stage that ran, the exit within 15 s with 128 + the signal's number, nothing
-    marked complete that was not, and a re-run that serves every earlier stage from the cache and resumes training
-    from the checkpoint the stop wrote."""
+    marked complete that was not, and a re-run that serves every earlier stage from the cache, resumes training from
+    the checkpoint the stop wrote and shows the progress of the stages it runs (training, video)."""
     ws, out = tmp_path / "ws", tmp_path / "run"
     training = ["training.vanilla_iterations=40", "training.distortion_iterations=0", "training.checkpoint_every=1000"]
     errors = tmp_path / "stderr.txt"
@@ -184,8 +184,12 @@ def test_a_signal_during_training_stops_the_run_within_seconds_and_the_rerun_res
     assert any(f"{signal.Signals(signum).name} received" in line for line in lines)
     assert not (out / "report.json").exists() and list((ws / "checkpoints").glob("*.pt"))
 
+    capsys.readouterr()
     state = run_lift(photo, ws, out, *training)
     assert state.is_completed(), state.message
+    rerun_lines = capsys.readouterr().err.splitlines()
+    for stage in ("training", "video"):
+        assert any(line.startswith(f"{stage}: ") and ", done" in line for line in rerun_lines), (stage, rerun_lines)
     report = state.result()
     states = stage_states(report)
     assert all(states[s] == "Cached" for s in states if s not in ("training", "video", "export")), states

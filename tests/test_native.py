@@ -104,7 +104,7 @@ def test_compiled_projection_equals_the_torch_projection_and_its_gradients():
     assert torch.equal(got[3], ref[3]) and int((ref[3] == 0).sum()) > 60       # the same culled and kept
     for name, a, b in zip(["means2d", "conics", "depths", "d_means", "d_quats", "d_scales"],
                           list(ref[:3]) + ref_grads, list(got[:3]) + grads):
-        torch.testing.assert_close(b, a, rtol=1e-9, atol=1e-9 * float(a.abs().max()), msg=name)
+        torch.testing.assert_close(b, a, rtol=1e-9, atol=1e-9 * float(a.detach().abs().max()), msg=name)
 
 
 def test_a_camera_that_needs_a_gradient_gets_one_from_the_native_backend():

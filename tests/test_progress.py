@@ -49,10 +49,15 @@ def test_the_first_signal_asks_for_a_stop_and_the_next_progress_call_raises(sign
 
 
 def test_a_second_sigint_goes_to_the_handler_that_was_there():
-    with stop_on_signals():
-        signal.raise_signal(signal.SIGINT)
-        with pytest.raises(KeyboardInterrupt):
+    before = signal.signal(signal.SIGINT, signal.default_int_handler)     # Python's own, whatever ran earlier
+    try:
+        with stop_on_signals():
             signal.raise_signal(signal.SIGINT)
+            with pytest.raises(KeyboardInterrupt):
+                signal.raise_signal(signal.SIGINT)
+        assert signal.getsignal(signal.SIGINT) is signal.default_int_handler
+    finally:
+        signal.signal(signal.SIGINT, before)
 
 
 def test_a_stopped_body_gives_a_cancelled_state_and_a_finished_one_its_result():
