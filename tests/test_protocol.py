@@ -87,13 +87,18 @@ def test_scale_from_depth_and_from_points(gaussians_and_K):
         P.estimate_scale(g, K, [inp], points, EvaluationSettings(scale_source="depth"), bg)
 
 
+def image_at(g, K, c2w, bg):
+    """The Gaussians rendered at camera-to-world c2w, as uint8 RGB."""
+    with torch.no_grad():
+        rgb = render_pose(g, torch.from_numpy(np.linalg.inv(c2w)).float(), K, W, H, bg).rgb.clamp(0, 1)
+    return (rgb.numpy() * 255).round().astype(np.uint8)
+
+
 def test_pose_refinement_moves_a_perturbed_pose_towards_the_truth(gaussians_and_K):
     g, K = gaussians_and_K
     bg = torch.zeros(3)
     true = make_c2w(axis_angle_to_rotmat([0, 1, 0], 0.05), [0.1, 0.0, 0.0])
-    with torch.no_grad():
-        rgb = render_pose(g, torch.from_numpy(np.linalg.inv(true)).float(), K, W, H, bg).rgb.clamp(0, 1)
-    view = P.EvalView("gt", (rgb.numpy() * 255).round().astype(np.uint8), true, K)
+    view = P.EvalView("gt", image_at(g, K, true, bg), true, K)
     start = true @ make_c2w(axis_angle_to_rotmat([1, 0.3, 0], 0.03), [0.13, 0.03, 0.02])
     best, log = P.refine_pose(g, torch.from_numpy(view.image).float() / 255.0, K, start,
                               EvaluationSettings(refine_iterations=60), bg, 2.0)
@@ -154,9 +159,7 @@ def test_the_comparison_picture_renders_the_first_view_at_its_refined_pose(gauss
     g, K = gaussians_and_K
     bg = torch.zeros(3)
     off = make_c2w(axis_angle_to_rotmat([0, 1, 0], 0.03), [0.05, 0.0, 0.0])
-    with torch.no_grad():
-        rendered = render_pose(g, torch.from_numpy(np.linalg.inv(off)).float(), K, W, H, bg).rgb.clamp(0, 1)
-    gt_image = (rendered.numpy() * 255).round().astype(np.uint8)
+    gt_image = image_at(g, K, off, bg)
     base = make_c2w(axis_angle_to_rotmat([1, 0, 0], 0.2), [1.0, 2.0, 3.0])     # the dataset's input camera
     inp = P.EvalView("in", np.full((H, W, 3), 7, np.uint8), base, K, None)
     gt = P.EvalView("gt", gt_image, P.to_dataset(off, base, 2.0), K, None)
