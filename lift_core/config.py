@@ -380,7 +380,7 @@ class TrainingSettings(Settings):
         default="auto", description="where training runs: cpu (a CPU tile rasterizer, `rasterizer`) or cuda (gsplat, the "
         "`cuda` extra); auto: cuda when torch sees a GPU and gsplat imports, else cpu")
     rasterizer: Literal["auto", "native", "torch"] = Field(
-        default="auto", description="the CPU rasterizer: native (compiled compositing, needs numba), torch (pure "
+        default="auto", description="the CPU rasterizer: native (compiled projection, binning and compositing, needs numba), torch (pure "
         "torch); auto: native when numba imports, else torch. On CUDA gsplat is used")
     use_distortion_field: bool = Field(default=True, description="ablation: False trains vanilla 3DGS throughout")
     use_l_distort: bool = Field(default=True, description="ablation: False drops L_distort")

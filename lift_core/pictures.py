@@ -56,10 +56,19 @@ def _labelled(image: np.ndarray, label: str) -> np.ndarray:
     return tile
 
 
-def _series(entries: list[dict], key: str) -> tuple[np.ndarray, np.ndarray]:
-    pts = [(e["step"], e[key]) for e in entries if e.get(key) is not None and np.isfinite(e[key])]
-    return (np.array([p[0] for p in pts], float), np.array([p[1] for p in pts], float)) if pts else \
-        (np.zeros(0), np.zeros(0))
+def _curves(loss: list[dict], evals: list[dict]) -> tuple[float, list[tuple]]:
+    """(the last iteration, [(name, steps, values scaled to [0, 1], least value, greatest value)]) of the loss and the
+    held-out PSNR, each on its own scale; a curve without finite values is left out."""
+    out = []
+    for name, entries, key in (("loss", loss, "loss"), ("held-out PSNR (dB)", evals, "psnr")):
+        pts = np.array([(e["step"], e[key]) for e in entries if e.get(key) is not None and np.isfinite(e[key])],
+                       float).reshape(-1, 2)
+        if len(pts):
+            lo, hi = float(pts[:, 1].min()), float(pts[:, 1].max())
+            scaled = np.full(len(pts), 0.5) if hi - lo < 1e-12 else (pts[:, 1] - lo) / (hi - lo)
+            out.append((name, pts[:, 0], scaled, lo, hi))
+    span = max([1.0] + [float(x.max()) for _, x, _, _, _ in out])
+    return span, out
 
 
 def curves_image(loss: list[dict], evals: list[dict], width: int = 320, height: int = TILE_H) -> np.ndarray:
@@ -67,17 +76,13 @@ def curves_image(loss: list[dict], evals: list[dict], width: int = 320, height: 
     out = np.full((height, width, 3), 255, np.uint8)
     left, right, top, bottom = 8, width - 8, 8, height - 16
     cv2.rectangle(out, (left, top), (right, bottom), (200, 200, 200), 1)
-    steps = np.concatenate([_series(loss, "loss")[0], _series(evals, "psnr")[0], [1.0]])
-    span = max(steps.max(), 1.0)
-    for (x, y), colour in ((_series(loss, "loss"), (40, 90, 200)), (_series(evals, "psnr"), (200, 50, 40))):
-        if len(x) == 0:
-            continue
-        lo, hi = float(y.min()), float(y.max())
-        ys = np.full_like(y, 0.5) if hi - lo < 1e-12 else (y - lo) / (hi - lo)
+    span, curves = _curves(loss, evals)
+    for name, x, ys, _, _ in curves:
+        colour = (40, 90, 200) if name == "loss" else (200, 50, 40)
         pts = np.stack([left + x / span * (right - left), bottom - ys * (bottom - top)], -1).round().astype(np.int32)
         cv2.polylines(out, [pts], False, colour, 1, cv2.LINE_AA)
-        for p in pts if len(pts) == 1 else []:
-            cv2.circle(out, tuple(int(c) for c in p), 2, colour, -1)
+        if len(pts) == 1:                  # a single point draws no line
+            cv2.circle(out, (int(pts[0, 0]), int(pts[0, 1])), 2, colour, -1)
     label = "loss (blue), held-out PSNR (red) by iteration"
     cv2.putText(out, label, (left, height - 4), cv2.FONT_HERSHEY_SIMPLEX, 0.33, (60, 60, 60), 1, cv2.LINE_AA)
     return out
@@ -138,19 +143,13 @@ def _img(image: np.ndarray, title: str, height: int = 160) -> str:
 def curves_svg(loss: list[dict], evals: list[dict], width: int = 560, height: int = 220) -> str:
     """The training curves as inline SVG: loss (left axis) and held-out PSNR (right axis) against the iteration."""
     left, right, top, bottom = 50, width - 50, 12, height - 30
-    steps = np.concatenate([_series(loss, "loss")[0], _series(evals, "psnr")[0], [1.0]])
-    span = max(steps.max(), 1.0)
+    span, curves = _curves(loss, evals)
     parts = [f'<svg xmlns="http://www.w3.org/2000/svg" width="{width}" height="{height}" class="curves">',
              f'<rect x="{left}" y="{top}" width="{right - left}" height="{bottom - top}" fill="none" stroke="#ccc"/>',
              f'<text x="{(left + right) / 2}" y="{height - 8}" text-anchor="middle">'
              f"iteration (0 to {int(span)})</text>"]
-    for (x, y), colour, name, anchor, at in ((_series(loss, "loss"), "#2860c8", "loss", "end", left - 4),
-                                              (_series(evals, "psnr"), "#c83228", "held-out PSNR (dB)", "start",
-                                               right + 4)):
-        if len(x) == 0:
-            continue
-        lo, hi = float(y.min()), float(y.max())
-        ys = np.full_like(y, 0.5) if hi - lo < 1e-12 else (y - lo) / (hi - lo)
+    for name, x, ys, lo, hi in curves:
+        colour, anchor, at = ("#2860c8", "end", left - 4) if name == "loss" else ("#c83228", "start", right + 4)
         coords = " ".join(f"{left + s / span * (right - left):.1f},{bottom - v * (bottom - top):.1f}"
                           for s, v in zip(x, ys))
         parts.append(f'<polyline points="{coords}" fill="none" stroke="{colour}" stroke-width="1.5"><title>{name}'

@@ -94,23 +94,24 @@ def read_views(ws: Workspace, ref: StageRef) -> tuple[list[protocol.EvalView], n
 @task(name="score-scene", cache_policy=SCORE, **PERSIST)
 def score_scene(ws: Workspace, views: StageRef, gaussians: StageRef, config: LiftConfig) -> dict:
     """Align, refine and score the ground-truth views against the lift's Gaussians (protocol steps 3-5)."""
+    chosen, points, g, background = _scene_inputs(ws, views, gaussians, config)
+    return protocol.evaluate_views(g, pipeline.input_K(config), chosen, points, config.evaluation, background,
+                                   ProgressBar("refinement", get_run_logger(), "step"))
+
+
+def _scene_inputs(ws: Workspace, views: StageRef, gaussians: StageRef, config: LiftConfig):
+    """(the chosen views, the scene's points or None, the lift's Gaussians, the training background)."""
     import torch
 
     chosen, points = read_views(ws, views)
     g, _ = read_gaussians(ws, gaussians)
-    background = torch.tensor(config.training.background, dtype=torch.float32)
-    return protocol.evaluate_views(g, pipeline.input_K(config), chosen, points, config.evaluation, background,
-                                   ProgressBar("refinement", get_run_logger(), "step"))
+    return chosen, points, g, torch.tensor(config.training.background, dtype=torch.float32)
 
 
 def write_comparison(ws: Workspace, views: StageRef, gaussians: StageRef, scores: dict, config: LiftConfig,
                      path: Path) -> None:
     """Write the scene's comparison picture (input, first ground-truth view, render at its refined pose) as a PNG."""
-    import torch
-
-    chosen, _ = read_views(ws, views)
-    g, _ = read_gaussians(ws, gaussians)
-    background = torch.tensor(config.training.background, dtype=torch.float32)
+    chosen, _, g, background = _scene_inputs(ws, views, gaussians, config)
     picture = protocol.comparison(g, chosen, scores, background)
     path.parent.mkdir(parents=True, exist_ok=True)
     cv2.imwrite(str(path), cv2.cvtColor(picture, cv2.COLOR_RGB2BGR))

@@ -62,16 +62,23 @@ def _cell(value) -> str:
     return f"{value:.3f}" if isinstance(value, float) else str(value)
 
 
+TABLE_COLUMNS = ("psnr", "ssim", "lpips", "psnr_before", "l1_before", "l1")
+
+
+def _table_row(r: dict, error_chars: int) -> list[str]:
+    """A scene's cells: dataset, scene, config, status (a failure with its error cut to `error_chars`), the scores."""
+    ok = r["status"] == "ok"
+    status = r["status"] if ok else f"failed: {r.get('error', '')[:error_chars]}"
+    cells = [_cell(r.get(c)) for c in TABLE_COLUMNS] if ok else [""] * len(TABLE_COLUMNS)
+    return [r["dataset"], r["scene"], r["config"], status, *cells]
+
+
 def to_markdown(rows: list[dict], summary: dict) -> str:
     """Per-scene table and the means per dataset (LPIPS n/a where the weights are not installed)."""
-    cols = ("psnr", "ssim", "lpips", "psnr_before", "l1_before", "l1")
     lines = ["# Benchmark", "", f"{summary['scenes']} scenes, {summary['failed']} failed.", "",
-             "| dataset | scene | config | status | " + " | ".join(cols) + " |",
-             "|---" * (4 + len(cols)) + "|"]
-    for r in rows:
-        cells = [_cell(r.get(c)) for c in cols] if r["status"] == "ok" else [""] * len(cols)
-        status = r["status"] if r["status"] == "ok" else f"failed: {r.get('error', '')[:80]}"
-        lines.append(f"| {r['dataset']} | {r['scene']} | {r['config']} | {status} | " + " | ".join(cells) + " |")
+             "| dataset | scene | config | status | " + " | ".join(TABLE_COLUMNS) + " |",
+             "|---" * (4 + len(TABLE_COLUMNS)) + "|"]
+    lines += ["| " + " | ".join(_table_row(r, 80)) + " |" for r in rows]
     lines += ["", "## Means per dataset (after test-pose refinement)", "",
               "| dataset | scenes | PSNR | SSIM | LPIPS (alex) | PSNR before refinement |", "|---|---|---|---|---|---|"]
     for d, m in summary["by_dataset"].items():
@@ -83,18 +90,15 @@ def to_markdown(rows: list[dict], summary: dict) -> str:
 def to_html(rows: list[dict], summary: dict, pictures: dict[str, bytes]) -> str:
     """The per-scene table as one self-contained HTML page, each scene's row with its comparison picture (PNG bytes
     by scene name: input, ground truth and render side by side) embedded."""
-    cols = ("psnr", "ssim", "lpips", "psnr_before", "l1_before", "l1")
-    head = "".join(f"<th>{c}</th>" for c in ("dataset", "scene", "config", "status", *cols,
+    head = "".join(f"<th>{c}</th>" for c in ("dataset", "scene", "config", "status", *TABLE_COLUMNS,
                                              "input | ground truth | render"))
     body = []
     for r in rows:
-        cells = [_cell(r.get(c)) for c in cols] if r["status"] == "ok" else [""] * len(cols)
-        status = r["status"] if r["status"] == "ok" else f"failed: {r.get('error', '')[:200]}"
         picture = pictures.get(r["scene"])
         image = (f'<img src="data:image/png;base64,{base64.b64encode(picture).decode()}" '
                  f'alt="{html.escape(r["scene"])}: input, ground truth, render">') if picture else ""
-        body.append("<tr>" + "".join(f"<td>{html.escape(str(c))}</td>" for c in
-                                     (r["dataset"], r["scene"], r["config"], status, *cells)) + f"<td>{image}</td></tr>")
+        body.append("<tr>" + "".join(f"<td>{html.escape(str(c))}</td>" for c in _table_row(r, 200))
+                    + f"<td>{image}</td></tr>")
     return ("<!doctype html><html><head><meta charset='utf-8'><title>Benchmark</title><style>"
             "body{font-family:sans-serif;margin:2em}table{border-collapse:collapse}td,th{border:1px solid #ccc;"
             "padding:2px 8px;font-size:13px}img{height:96px}</style></head><body><h1>Benchmark</h1>"

@@ -1,5 +1,5 @@
 """Gaussian rasterization with gsplat's conventions: one entry point, CPU tile rasterizers (`native`: compiled
-compositing, lift_core/splatting/native.py; `torch`: pure torch), gsplat on CUDA, and a brute-force dense reference
+projection, binning and compositing, lift_core/splatting/native.py; `torch`: pure torch), gsplat on CUDA, and a brute-force dense reference
 that the tests hold them against.
 
 Conventions (as gsplat's `rasterization`): means [N, 3] world, quats [N, 4] (w, x, y, z, need not be unit), scales
@@ -213,8 +213,8 @@ def bin_tiles(proj: Projected, width: int, height: int, ts: int):
 
 def rasterize_tiles(means, quats, scales, opacities, colors, viewmat, K, width: int, height: int,
                     background=None, settings: RasterSettings | None = None) -> RenderOutput:
-    """CPU tile rasterizer: Gaussians binned to the tiles their 3-sigma box touches, sorted by depth per tile, tiles
-    evaluated in batches padded to their longest list (memory bounded by `settings.max_elements`)."""
+    """CPU tile rasterizer: Gaussians binned to the tiles their 1/255 alpha radius touches, sorted by depth per tile,
+    tiles evaluated in batches padded to their longest list (memory bounded by `settings.max_elements`)."""
     settings = settings or RasterSettings()
     background = torch.zeros(3, dtype=means.dtype) if background is None else background
     ts = settings.tile_size
@@ -274,7 +274,8 @@ def rasterize_tiles(means, quats, scales, opacities, colors, viewmat, K, width: 
 
 def rasterize_native(means, quats, scales, opacities, colors, viewmat, K, width: int, height: int,
                      background=None, settings: RasterSettings | None = None) -> RenderOutput:
-    """The tile rasterizer with compiled compositing and gradients (lift_core.splatting.native; needs numba)."""
+    """The tile rasterizer with compiled projection, binning, compositing and their gradients
+    (lift_core.splatting.native; needs numba); the projection is torch's when the camera needs a gradient."""
     from lift_core.splatting import native
 
     ts = (settings or RasterSettings()).tile_size
