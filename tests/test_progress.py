@@ -34,6 +34,7 @@ def test_a_resumed_stage_counts_only_its_own_work_in_the_rate(capsys, monkeypatc
 
 @pytest.mark.parametrize("signum", [signal.SIGTERM, signal.SIGINT], ids=["SIGTERM", "SIGINT"])
 def test_the_first_signal_asks_for_a_stop_and_the_next_progress_call_raises(signum, capsys):
+    before = {s: signal.getsignal(s) for s in (signal.SIGTERM, signal.SIGINT)}
     with stop_on_signals():
         bar = ProgressBar("depth", unit="view")
         bar(1, 3)
@@ -42,7 +43,7 @@ def test_the_first_signal_asks_for_a_stop_and_the_next_progress_call_raises(sign
         with pytest.raises(StopRequested, match="run the same command again to resume"):
             bar(2, 3)
     assert f"{signal.Signals(signum).name} received" in capsys.readouterr().err
-    assert signal.getsignal(signal.SIGTERM) is not None
+    assert {s: signal.getsignal(s) for s in before} == before          # the handlers that were there, back
     with stop_on_signals():                 # a new run in the same process starts without the old request
         check_stop()
         assert stop_signal() is None
