@@ -20,6 +20,8 @@ deployments:
     work_pool:
       name: lift3d-process
 
+  # The scenes run inside the benchmark's own run unless its parameters say otherwise: `dask` (a scheduler address)
+  # or `scene_deployment: evaluate-scene/evaluate-scene` (one run of the deployment below per scene, on its pool).
   - name: benchmark
     description: the single-view benchmark on a dataset (dataset, root, scenes; results in options.out)
     entrypoint: flows/evaluate.py:benchmark
@@ -27,6 +29,12 @@ deployments:
     parameters:
       options:
         config: cpu-small
-      workers: 1
+    work_pool:
+      name: lift3d-process
+
+  - name: evaluate-scene
+    description: one scene of the single-view benchmark (dataset, folder; its row in options.out/scenes/<scene>)
+    entrypoint: flows/evaluate.py:evaluate_scene
+    tags: [lift3d]
     work_pool:
       name: lift3d-process

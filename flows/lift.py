@@ -8,7 +8,8 @@ follows. Stages tagged `gpu` (generation, depth, matching, training) obey a Pref
 when one exists (`prefect concurrency-limit create gpu 1`).
 """
 
-from __future__ import annotations
+# No `from __future__ import annotations`: a flow shipped to a Dask worker is pickled by value, and Prefect
+# validates its parameters from the annotations, which must then be objects, not names.
 
 import time
 from pathlib import Path

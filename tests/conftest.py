@@ -53,3 +53,18 @@ def child_env() -> dict[str, str]:
     server = SubprocessASGIServer()          # the process-wide instance the ephemeral client uses
     server.start()
     return {**os.environ, "PREFECT_API_URL": server.api_url}
+
+
+@pytest.fixture(scope="session")
+def small_benchmark(tmp_path_factory) -> tuple[Path, list[dict]]:
+    """tests/small_benchmark.py's three scenes and their rows from the benchmark flow run in this process."""
+    from flows.evaluate import EvaluateOptions, run_benchmark
+    from tests.small_benchmark import CONFIG, SETTINGS, write_scene
+
+    root, runs = tmp_path_factory.mktemp("small-scenes"), tmp_path_factory.mktemp("small-local")
+    for seed in range(3):
+        write_scene(root, seed)
+    options = EvaluateOptions(config=CONFIG, set=SETTINGS, workspace=str(runs / "ws"), out=str(runs / "out"))
+    result, error = run_benchmark("synthetic", str(root), None, options)
+    assert error is None, error
+    return root, result["rows"]

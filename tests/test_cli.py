@@ -1,6 +1,7 @@
 """The `lift3d plan` (summaries and camera-path files) and `lift3d synth` commands: JSON on the last stdout line, files a COLMAP reader accepts."""
 
 import json
+import sys
 
 import numpy as np
 import pytest
@@ -122,7 +123,7 @@ def test_bench_splat_refines_poses_only_on_the_synthetic_benchmark(capsys, tmp_p
     assert "--refine-poses" in capsys.readouterr().err
 
 
-def test_evaluate_refuses_bad_arguments_before_starting(tmp_path, capsys):
+def test_evaluate_refuses_bad_arguments_before_starting(tmp_path, capsys, monkeypatch):
     from lift_core.config import RenderSettings, SceneSettings, TrajectorySettings
     from lift_core.evaluation.datasets import write_scene_folder
 
@@ -133,8 +134,11 @@ def test_evaluate_refuses_bad_arguments_before_starting(tmp_path, capsys):
              (["--dataset", "synthetic", "--root", str(tmp_path / "none")], "no such folder"),
              (["--dataset", "synthetic", "--root", str(root), "--scenes", "../etc"], "plain folder name"),
              (["--dataset", "llff", "--root", str(root), "--scenes", "dl3dv"], "lists dl3dv scenes, not llff"),
+             (["--dataset", "synthetic", "--root", str(root), "--dask", "tcp://127.0.0.1:1", "--scene-deployment",
+               "evaluate-scene/evaluate-scene"], "give one"),
              (["--dataset", "synthetic", "--root", str(root), "--dask", "tcp://127.0.0.1:1"],
               "--dask needs prefect-dask")]
+    monkeypatch.setitem(sys.modules, "prefect_dask", None)      # as where the dask extra is not installed
     for args, message in cases:
         assert main(["evaluate", *args, "--out", str(tmp_path / "o")]) == 2, args
         assert message in capsys.readouterr().err, args

@@ -1,6 +1,6 @@
-"""The `lift` and `benchmark` deployments end to end on a real Prefect server (SQLite, 127.0.0.1) with a process
-worker: registered from prefect.yaml by `prefect deploy`, run by `prefect deployment run --watch`; server and worker
-stopped by pid."""
+"""The deployments end to end on a real Prefect server (SQLite, 127.0.0.1) with two process workers on one work
+pool: registered from prefect.yaml by `prefect deploy`, run by `prefect deployment run --watch`; the `benchmark`
+deployment fans its scenes out as `evaluate-scene` runs that both workers take; server and workers stopped by pid."""
 
 from __future__ import annotations
 
@@ -18,8 +18,7 @@ import pyarrow.parquet as pq
 import pytest
 import yaml
 
-from lift_core.config import RenderSettings, SceneSettings, TrajectorySettings
-from lift_core.evaluation.datasets import write_scene_folder
+from tests.small_benchmark import CONFIG, SETTINGS, assert_same_scores
 
 pytestmark = pytest.mark.slow
 REPO = Path(__file__).resolve().parent.parent
@@ -55,17 +54,25 @@ def stop(process: subprocess.Popen) -> None:
             process.wait()
 
 
-def test_lift_and_benchmark_deployments_run_to_completion_on_a_server_with_a_process_worker(tmp_path, photo):
+def api_post(api: str, path: str, body: dict) -> list[dict]:
+    request = urllib.request.Request(f"{api}/{path}", data=json.dumps(body).encode(), method="POST",
+                                     headers={"Content-Type": "application/json"})
+    with urllib.request.urlopen(request, timeout=10) as response:
+        return json.loads(response.read())
+
+
+def test_deployments_run_on_a_server_and_the_benchmark_fans_scenes_out_to_both_workers(tmp_path, photo,
+                                                                                        small_benchmark):
     port = free_port()
     api = f"http://127.0.0.1:{port}/api"
     env = {**os.environ, "PREFECT_HOME": str(tmp_path / "home"), "PREFECT_API_URL": api, "LIFT3D_REPO": str(REPO),
            "PREFECT_SERVER_ANALYTICS_ENABLED": "false", "PREFECT_LOGGING_LEVEL": "WARNING",
-           "PREFECT_WORKER_QUERY_SECONDS": "2"}                  # the worker polls for scheduled runs every 2 s
+           "PREFECT_WORKER_QUERY_SECONDS": "2"}                  # a worker polls for scheduled runs every 2 s
     started = []
 
-    def start(*args):
+    def start(*args, log):
         started.append(subprocess.Popen([PREFECT, *args], cwd=REPO, env=env, start_new_session=True,
-                                        stdout=open(tmp_path / f"{args[0]}.log", "w"), stderr=subprocess.STDOUT))
+                                        stdout=open(tmp_path / f"{log}.log", "w"), stderr=subprocess.STDOUT))
         return started[-1]
 
     def cli(*args, timeout=120):
@@ -73,35 +80,48 @@ def test_lift_and_benchmark_deployments_run_to_completion_on_a_server_with_a_pro
         assert done.returncode == 0, done.stdout[-2000:] + done.stderr[-2000:]
         return done.stdout
 
+    def run(deployment, params):
+        cli("deployment", "run", deployment, "--params", json.dumps(params), "--watch", "--watch-interval", "1",
+            "--watch-timeout", "600", timeout=660)
+
     try:
-        server = start("server", "start", "--host", "127.0.0.1", "--port", str(port))
+        server = start("server", "start", "--host", "127.0.0.1", "--port", str(port), log="server")
         wait_healthy(api, server)
         pool = yaml.safe_load((REPO / "prefect.yaml").read_text())["deployments"][0]["work_pool"]["name"]
         cli("work-pool", "create", pool, "--type", "process")
-        cli("--no-prompt", "deploy", "--name", "lift")
-        start("worker", "start", "--pool", pool)
+        cli("--no-prompt", "deploy", "--all")
+        # Two workers of two runs each: the benchmark's own run takes one slot, so its three scene runs cannot all
+        # go to one worker.
+        for name in ("w1", "w2"):
+            start("worker", "start", "--pool", pool, "--name", name, "--limit", "2", log=name)
         out = tmp_path / "run"
         quick = ["training.vanilla_iterations=5", "training.distortion_iterations=5"]    # runs, not quality
-        params = {"image": str(photo), "options": {"config": "tiny", "set": quick, "workspace": str(tmp_path / "ws"),
-                                                   "out": str(out)}}
-        cli("deployment", "run", "lift/lift", "--params", json.dumps(params), "--watch", "--watch-interval", "1",
-            "--watch-timeout", "600", timeout=660)
+        run("lift/lift", {"image": str(photo), "options": {"config": "tiny", "set": quick,
+                                                           "workspace": str(tmp_path / "ws"), "out": str(out)}})
         report = json.loads((out / "report.json").read_text())
+        assert {row["stage"] for row in report["stages"]} >= {"input", "training", "export"}
         assert {row["state"] for row in report["stages"]} == {"Completed"}
         assert (out / "gaussians.ply").stat().st_size > 0 and report["config"] == "tiny"
 
-        # the benchmark deployment: one synthetic scene, two ground-truth views, a few refinement steps
-        write_scene_folder(tmp_path / "data" / "s0", SceneSettings(seed=0), TrajectorySettings.model_validate("tiny"),
-                           RenderSettings(width=48, height=48))
-        cli("--no-prompt", "deploy", "--name", "benchmark")
+        root, local_rows = small_benchmark
         results = tmp_path / "bench"
-        params = {"dataset": "synthetic", "root": str(tmp_path / "data"),
-                  "options": {"config": "tiny", "set": ["evaluation.refine_iterations=5", "evaluation.gt_views=2"],
-                              "workspace": str(tmp_path / "ws"), "out": str(results)}}
-        cli("deployment", "run", "benchmark/benchmark", "--params", json.dumps(params), "--watch", "--watch-interval", "1",
-            "--watch-timeout", "600", timeout=660)
+        params = {"dataset": "synthetic", "root": str(root), "scene_deployment": "evaluate-scene/evaluate-scene",
+                  "options": {"config": CONFIG, "set": SETTINGS, "workspace": str(tmp_path / "ws"),
+                              "out": str(results)}}
+        run("benchmark/benchmark", params)
         rows = pq.read_table(results / "results.parquet").to_pylist()
-        assert [(r["scene"], r["status"]) for r in rows] == [("s0", "ok")] and rows[0]["psnr"] > 10
+        assert {r["worker"] for r in rows} == {"w1", "w2"}          # both workers took scenes
+        assert all(r["state"] == "Completed" for r in rows)
+        assert_same_scores(rows, local_rows)
+        assert "| synthetic | 3 |" in (results / "summary.md").read_text()
+        scene_runs = {"flow_runs": {"name": {}}, "deployments": {"name": {"any_": ["evaluate-scene"]}}}
+        assert len(api_post(api, "flow_runs/filter", scene_runs)) == 3
+
+        # Run again: every scene's child run completed, so none is started and the rows come from the cache.
+        run("benchmark/benchmark", params)
+        rows = pq.read_table(results / "results.parquet").to_pylist()
+        assert [r["state"] for r in rows] == ["Cached"] * 3 and {r["worker"] for r in rows} == {"w1", "w2"}
+        assert len(api_post(api, "flow_runs/filter", scene_runs)) == 3
     finally:
         for process in reversed(started):
             stop(process)

@@ -47,16 +47,18 @@ def cmd_evaluate(args) -> int:
     scenes = scene_list(args.scenes, args.dataset)
     scene_folders(args.dataset, args.root, scenes)            # bad kind, root or names: fail before Prefect starts
     refuse_unmet(config)
+    if args.dask and args.scene_deployment:
+        raise UsageError("--dask and --scene-deployment: give one (scenes run on a Dask cluster or a work pool)")
     if args.dask:
         try:
             import prefect_dask  # noqa: F401
         except ImportError:
-            raise UsageError("--dask needs prefect-dask: pip install prefect-dask") from None
+            raise UsageError("--dask needs prefect-dask and distributed: pip install -e \".[dask]\"") from None
     from flows.evaluate import EvaluateOptions, run_benchmark
 
     options = EvaluateOptions(config=args.config, set=args.set or [], workspace=args.workspace, out=args.out)
     result, error = run_benchmark(args.dataset, str(Path(args.root).resolve()), scenes, options, args.workers,
-                                  args.dask)
+                                  args.dask, args.scene_deployment)
     if result is None and (code := stopped("evaluate", error, args.json)) is not None:
         return code
     if result is None:
@@ -145,8 +147,12 @@ def add_parsers(sub) -> None:
     p.add_argument("--config", default="cpu-small", help="config preset or YAML file (default: cpu-small)")
     p.add_argument("--set", action="append", metavar="KEY=VALUE", help="override a setting, e.g. "
                    "evaluation.refine_iterations=200 (repeatable)")
-    p.add_argument("--workers", type=int, default=1, help="scenes evaluated at once (default 1)")
-    p.add_argument("--dask", metavar="ADDRESS", help="run scenes on a Dask cluster (needs prefect-dask)")
+    p.add_argument("--workers", type=int, help="scenes evaluated at once (default 1; with --scene-deployment, "
+                   "child runs in flight, default all)")
+    p.add_argument("--dask", metavar="ADDRESS", help="run the scenes on the Dask cluster whose scheduler is at "
+                   "ADDRESS, e.g. tcp://10.0.0.5:8786 (needs the dask extra)")
+    p.add_argument("--scene-deployment", metavar="NAME", help="run each scene as a run of this deployment on its "
+                   "work pool, e.g. evaluate-scene/evaluate-scene (needs a Prefect server)")
     p.add_argument("--workspace", help="workspace folder (default: $LIFT3D_WORKSPACE or ~/.cache/lift3d)")
     p.add_argument("--out", required=True, help="results folder: results.parquet, summary.md, scenes/<scene>/")
     p.add_argument("--json", action="store_true", help="one JSON line per scene row, then the summary")

@@ -1,0 +1,102 @@
+"""`lift3d evaluate --dask ADDRESS` on a real `distributed.LocalCluster` (two worker processes of one thread each on
+127.0.0.1): the scenes run on both workers with the scores of the run in one process, and a worker killed by pid in
+the middle of a scene leaves a benchmark whose re-run computes only that scene's unfinished stages."""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+from pathlib import Path
+
+import pyarrow.parquet as pq
+import pytest
+
+from tests.processes import wait_for
+from tests.small_benchmark import assert_same_scores, cli_settings, write_scene
+
+pytestmark = pytest.mark.slow
+distributed = pytest.importorskip("distributed", reason="the test extra installs distributed")
+REPO = Path(__file__).resolve().parent.parent
+# The lift report's stage rows, by the report's key names (<workspace>/results/<key> is the stage's cache record).
+STAGE_OF_KEY = {"input": "input", "mono": "depth", "matches": "matching", "registration": "alignment",
+                "calibrated": "calibration", "gaussians": "training", "video": "video", "export": "export"}
+
+
+@pytest.fixture(scope="module")
+def cluster():
+    import dask
+
+    # A killed worker's scene fails at once (Dask's default reschedules it up to 3 times: the same resume, inside
+    # the run), and a worker holds only the scene it runs, so the kill hits exactly one scene.
+    with dask.config.set({"distributed.scheduler.allowed-failures": 0,
+                          "distributed.scheduler.worker-saturation": 1.0}):
+        with distributed.LocalCluster(n_workers=2, threads_per_worker=1, processes=True, host="127.0.0.1",
+                                      dashboard_address=":0") as local, distributed.Client(local) as client:
+            yield local.scheduler_address, client
+
+
+def evaluate(root, ws, out, env, address):
+    return subprocess.Popen([sys.executable, "-m", "flows.cli", "evaluate", "--dataset", "synthetic", "--root",
+                             str(root), "--workspace", str(ws), "--out", str(out), "--json", "--dask", address,
+                             *cli_settings()], cwd=REPO, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                            text=True, start_new_session=True)
+
+
+def finish(proc) -> tuple[int, list[dict], dict]:
+    stdout, stderr = proc.communicate(timeout=600)
+    lines = [json.loads(line) for line in stdout.strip().splitlines()]
+    assert lines, stderr[-3000:]
+    return proc.returncode, lines[:-1], lines[-1]
+
+
+def records(ws: Path) -> set[str]:
+    return {p.name for p in (ws / "results").iterdir()}
+
+
+def test_scenes_run_on_the_cluster_and_a_killed_worker_leaves_only_its_unfinished_stages(
+        cluster, small_benchmark, tmp_path, child_env):
+    address, client = cluster
+    root, local_rows = small_benchmark
+    data, ws, out = tmp_path / "data", tmp_path / "ws", tmp_path / "out"
+    data.mkdir()
+    for folder in root.iterdir():
+        os.symlink(folder, data / folder.name)
+
+    code, rows, summary = finish(evaluate(data, ws, out, child_env, address))
+    assert code == 0 and summary["scenes"] == 3 and summary["failed"] == 0
+    workers = set(client.scheduler_info()["workers"])
+    assert {r["worker"] for r in rows} == workers and len(workers) == 2      # both workers took scenes
+    assert_same_scores(rows, local_rows)
+    table = pq.read_table(out / "results.parquet").to_pylist()
+    assert {r["scene"]: r["worker"] for r in table} == {r["scene"]: r["worker"] for r in rows}
+
+    # A fourth scene; its worker is killed by pid once the scene has finished matching (mid-scene).
+    write_scene(data, 3)
+    before = records(ws)
+    proc = evaluate(data, ws, out, child_env, address)
+    wait_for(lambda: any(n.startswith("pointmaps-") for n in records(ws) - before), 300, proc,
+             "the new scene's matching")
+    busy = [w for w, keys in client.processing().items() if keys]
+    assert len(busy) == 1                         # only the new scene runs: the others are cached
+    pid = client.run(os.getpid, workers=busy)[busy[0]]
+    os.kill(pid, signal.SIGKILL)
+    code, rows, summary = finish(proc)
+    assert code == 1 and summary["failed"] == 1
+    killed = next(r for r in rows if r["status"] == "failed")
+    assert killed["scene"] == "scene3" and "KilledWorker" in killed["error"]
+    assert all(r["state"] == "Cached" for r in rows if r["scene"] != "scene3")
+    assert not (out / "scenes" / "scene3" / "row.json").exists()
+
+    finished = records(ws)            # what the killed worker had committed
+    code, rows, summary = finish(evaluate(data, ws, out, child_env, address))
+    assert code == 0 and summary["failed"] == 0 and summary["scenes"] == 4
+    assert [r["state"] for r in sorted(rows, key=lambda r: r["scene"])] == ["Cached"] * 3 + ["Completed"]
+    report = json.loads((out / "scenes" / "scene3" / "lift" / "report.json").read_text())
+    states = {row["stage"]: row["state"] for row in report["stages"]}
+    expected = {STAGE_OF_KEY[name]: "Cached" if key in finished else "Completed"
+                for name, key in report["keys"].items()}
+    assert {stage: states[stage] for stage in expected} == expected
+    assert expected["input"] == expected["matching"] == "Cached" and expected["export"] == "Completed"
