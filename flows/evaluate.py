@@ -15,6 +15,7 @@
 import json
 import platform
 import sys
+import threading
 import time
 from pathlib import Path
 
@@ -42,6 +43,7 @@ from tasks.workspace import StageRef, Workspace
 MAX_LOCAL_WORKERS = 16        # scenes at once in this process
 MAX_WORKERS = 64              # deployment runs in flight at once (each waited on by one thread here)
 STOP_CHECK_SECONDS = 1.0      # how long a wait on a scene goes before it looks for a stop request
+STATE_CHECK_SECONDS = 60.0    # how often a wait on a deployment run reads its state, in case an event was missed
 COMPARISON = "comparison.png"     # per scene, in <out>/scenes/<scene>/: input | ground truth | render
 
 
@@ -143,18 +145,24 @@ def _scene_run(deployment: str, kind: str, folder: str, options: EvaluateOptions
     child = run_deployment(deployment, parameters={"dataset": kind, "folder": folder,
                                                    "options": options.model_dump(mode="json")}, timeout=0)
     future = PrefectFlowRunFuture(child.id)
-    while not future.state.is_final():
+    finished = threading.Event()
+    future.add_done_callback(lambda _: finished.set())      # the server's terminal-state event, no polling
+    last_read = time.monotonic()
+    while not finished.wait(timeout=STOP_CHECK_SECONDS):
         try:
             check_stop()
         except StopRequested:
             with get_client(sync_client=True) as client:
                 client.set_flow_run_state(child.id, Cancelling(message="the benchmark was stopped"), force=True)
             raise
-        future.wait(timeout=STOP_CHECK_SECONDS)
-    if not future.state.is_completed():
-        raise RuntimeError(f"{deployment} run {child.name} ended {future.state.name}: {future.state.message}")
-    name = Path(folder).name
-    return json.loads((Path(options.out) / "scenes" / name / "row.json").read_text())
+        if time.monotonic() - last_read >= STATE_CHECK_SECONDS:      # in case the event was missed
+            last_read = time.monotonic()
+            if future.state.is_final():
+                break
+    state = future.state
+    if not state.is_completed():
+        raise RuntimeError(f"{deployment} run {child.name} ended {state.name}: {state.message}")
+    return json.loads((Path(options.out) / "scenes" / Path(folder).name / "row.json").read_text())
 
 
 def failed_row(dataset: str, scene: str, config: LiftConfig, error: str) -> dict:

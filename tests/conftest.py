@@ -68,3 +68,16 @@ def small_benchmark(tmp_path_factory) -> tuple[Path, list[dict]]:
     result, error = run_benchmark("synthetic", str(root), None, options)
     assert error is None, error
     return root, result["rows"]
+
+
+@pytest.fixture(scope="session")
+def tiny_lift(tmp_path_factory, photo) -> dict:
+    """The bundled photo lifted with the `tiny` config in this process: {"ws", "out" (the run folder), "report",
+    "root"}. Tests that change its workspace re-run the lift, which rewrites the run folder whole."""
+    from flows.lift import LiftOptions, lift
+
+    root = tmp_path_factory.mktemp("lift")
+    ws, out = root / "ws", root / "run"
+    state = lift(str(photo), LiftOptions(config="tiny", workspace=str(ws), out=str(out)), return_state=True)
+    assert state.is_completed(), state.message
+    return {"ws": ws, "out": out, "report": state.result(), "root": root}

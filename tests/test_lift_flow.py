@@ -40,12 +40,8 @@ def stage_states(report: dict) -> dict[str, str]:
 
 
 @pytest.fixture(scope="module")
-def first(tmp_path_factory, photo):
-    root = tmp_path_factory.mktemp("lift")
-    ws, out = root / "ws", root / "run"
-    state = run_lift(photo, ws, out)
-    assert state.is_completed(), state.message
-    return {"ws": ws, "out": out, "report": state.result(), "root": root}
+def first(tiny_lift):
+    return tiny_lift
 
 
 def test_first_run_executes_every_stage_and_writes_the_outputs(first):

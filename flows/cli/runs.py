@@ -98,6 +98,33 @@ def cmd_render(args) -> int:
     return 0
 
 
+def cmd_view(args) -> int:
+    """Serve a run folder in the browser (lift_core.viewer) until Ctrl-C or SIGTERM; print the address first."""
+    import signal
+    import threading
+
+    from lift_core.trajectory import plan_trajectory
+    from lift_core.viewer import Viewer, read_run_scene
+
+    config = _run_config(args.run)
+    try:
+        scene = read_run_scene(args.run, plan_trajectory(config.trajectory), config.output.video_frames,
+                               config.output.video_sweep)
+    except FileNotFoundError as exc:
+        raise UsageError(str(exc)) from None
+    try:
+        viewer = Viewer(scene, args.host, args.port)
+    except RuntimeError as exc:
+        raise UsageError(str(exc)) from None
+    stopped = threading.Event()
+    for signum in (signal.SIGINT, signal.SIGTERM):
+        signal.signal(signum, lambda *_: stopped.set())
+    print(f"lift3d view: {args.run} at {viewer.address} (Ctrl-C stops)", flush=True)
+    stopped.wait()
+    viewer.stop()
+    return 0
+
+
 def cmd_export(args) -> int:
     """Convert a run's (or any) 3DGS PLY to another format."""
     from lift_core.splatting.gaussians import load_ply, save_ply, save_splat
@@ -167,6 +194,13 @@ def add_parsers(sub) -> None:
     p.add_argument("--out", help="mp4 path (default: <run>/video-<frames>.mp4)")
     p.add_argument("--json", action="store_true")
     p.set_defaults(func=cmd_render)
+
+    p = sub.add_parser("view", help="look at a lift run in the browser: splats, cameras, point cloud, path (viser)")
+    p.add_argument("run", help="a lift run folder")
+    p.add_argument("--port", type=int, default=8080, help="port to serve on (default 8080)")
+    p.add_argument("--host", default="127.0.0.1", help="address to listen on (default 127.0.0.1; 0.0.0.0 for "
+                   "other machines)")
+    p.set_defaults(func=cmd_view)
 
     p = sub.add_parser("export", help="write a run's (or any 3DGS PLY's) Gaussians as .splat or PLY")
     p.add_argument("source", help="a lift run folder or a 3DGS PLY file")
