@@ -15,20 +15,16 @@ import cv2
 import pyarrow.parquet as pq
 import pytest
 
-from lift_core.config import RenderSettings, SceneSettings, TrajectorySettings
-from lift_core.evaluation.datasets import write_scene_folder
 from tests.processes import wait_for
+from tests.small_benchmark import cli_settings, write_scene
 
 pytestmark = pytest.mark.slow
 REPO = Path(__file__).resolve().parent.parent
-FAST = ["--config", "tiny", "--set", "evaluation.refine_iterations=10", "--set", "evaluation.gt_views=2",
-        "--set", "input.width=96", "--set", "input.height=72", "--set", "training.vanilla_iterations=15",
-        "--set", "training.distortion_iterations=5"]
 
 
 def evaluate(root, ws, out, env, *extra):
     return subprocess.Popen([sys.executable, "-m", "flows.cli", "evaluate", "--dataset", "synthetic", "--root",
-                             str(root), "--workspace", str(ws), "--out", str(out), "--json", *FAST, *extra],
+                             str(root), "--workspace", str(ws), "--out", str(out), "--json", *cli_settings(), *extra],
                             cwd=REPO, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
                             start_new_session=True)
 
@@ -44,8 +40,7 @@ def finish(proc) -> tuple[int, list[dict]]:
 def dataset(tmp_path_factory):
     root = tmp_path_factory.mktemp("synthetic")
     for seed in range(3):
-        write_scene_folder(root / f"scene{seed}", SceneSettings(seed=seed), TrajectorySettings.model_validate("tiny"),
-                           RenderSettings(width=64, height=64))
+        write_scene(root, seed)
     return root
 
 
@@ -61,8 +56,7 @@ def test_killed_benchmark_resumes_with_only_the_unfinished_scenes(dataset, tmp_p
     assert not (out / "results.parquet").exists()
 
     # The re-run also meets a fourth scene with a missing image: a failed row naming the file, exit code 1.
-    write_scene_folder(dataset / "broken", SceneSettings(seed=5), TrajectorySettings.model_validate("tiny"),
-                       RenderSettings(width=64, height=64))
+    write_scene(dataset, 5).rename(dataset / "broken")
     (dataset / "broken" / "images" / "0004.png").unlink()
     code, lines = finish(evaluate(dataset, ws, out, child_env))
     rows, summary = lines[:-1], lines[-1]
@@ -85,4 +79,4 @@ def test_killed_benchmark_resumes_with_only_the_unfinished_scenes(dataset, tmp_p
     page = (out / "summary.html").read_text()          # each scene's input | ground truth | render, embedded
     assert page.count('src="data:image/png;base64,') == 3
     comparison = cv2.imread(str(out / "scenes" / "scene2" / "comparison.png"))
-    assert comparison.shape == (72, 3 * 96, 3) and comparison[:, 192:].std() > 5      # a rendered third, not blank
+    assert comparison.shape == (48, 3 * 64, 3) and comparison[:, 128:].std() > 5      # a rendered third, not blank

@@ -95,7 +95,8 @@ def test_deployments_run_on_a_server_and_the_benchmark_fans_scenes_out_to_both_w
         for name in ("w1", "w2"):
             start("worker", "start", "--pool", pool, "--name", name, "--limit", "2", log=name)
         out = tmp_path / "run"
-        quick = ["training.vanilla_iterations=5", "training.distortion_iterations=5"]    # runs, not quality
+        quick = ["training.vanilla_iterations=5", "training.distortion_iterations=5", "input.width=64",
+                 "input.height=48"]                                            # runs, not quality
         run("lift/lift", {"image": str(photo), "options": {"config": "tiny", "set": quick,
                                                            "workspace": str(tmp_path / "ws"), "out": str(out)}})
         report = json.loads((out / "report.json").read_text())

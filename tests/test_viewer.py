@@ -30,7 +30,7 @@ REPO = Path(__file__).resolve().parent.parent
 @pytest.fixture(scope="module")
 def browser():
     require_chromium()
-    opened = Browser(1000, 750)
+    opened = Browser(800, 600)
     yield opened
     opened.close()
 
@@ -148,7 +148,7 @@ def test_lift3d_view_draws_the_run_and_answers_clicks_drags_and_ctrl_c(run, brow
         for pick in np.linspace(0, len(xs) - 1, 10).astype(int):
             browser.click(int(xs[pick]), int(ys[pick]))
             try:
-                browser.wait_for("/View [0-9]+/.test(document.body.innerText)", 3)
+                browser.wait_for("/View [0-9]+/.test(document.body.innerText)", 1.5)
                 break
             except AssertionError:
                 continue
