@@ -1,7 +1,7 @@
 """A lift run in the browser with viser (the viewer of the nerfstudio and gsplat projects): the Gaussians as splats,
 the input camera (red) and every generated camera (blue) as frustums, a click on one showing its frame in the side
 panel, the registration's point cloud behind a toggle, and the novel-view loop as a curve with a slider that puts the
-browser's camera on it. `read_run_scene` gathers what is shown from a run folder (plain arrays); `serve` shows it.
+browser's camera on it. `read_run_scene` gathers what is shown from a run folder (plain arrays); `Viewer` serves it.
 
 World coordinates are the run's (OpenCV: the input camera at the origin looking down +z, y down), so the viewer's up
 is -y and it opens behind the input camera, looking where it looks."""
@@ -16,9 +16,9 @@ import numpy as np
 import torch
 import trimesh
 
-from lift_core.cameras import quat_wxyz_to_rotmat, rotmat_to_quat_wxyz
+from lift_core.cameras import rotmat_to_quat_wxyz
 from lift_core.export import read_transforms_json, video_path
-from lift_core.splatting.gaussians import SH_C0, load_ply
+from lift_core.splatting.gaussians import SH_C0, load_ply, world_covariances
 from lift_core.trajectory import Plan
 
 INPUT_COLOUR = (220, 40, 40)
@@ -67,12 +67,6 @@ class RunScene:
         return cv2.cvtColor(cv2.imread(str(self.frames[view])), cv2.COLOR_BGR2RGB)
 
 
-def covariances(quats_wxyz: np.ndarray, scales: np.ndarray) -> np.ndarray:
-    """3D covariances [N, 3, 3] of Gaussians with rotations (wxyz, any norm) and linear scales [N, 3]."""
-    R = quat_wxyz_to_rotmat(quats_wxyz)
-    return np.einsum("nij,nj,nkj->nik", R, scales ** 2, R)
-
-
 def read_run_scene(run: str | Path, plan: Plan, path_frames: int, sweep: float) -> RunScene:
     """Gather a run folder's Gaussians (gaussians.ply), cameras and frames (transforms.json, frames/), point cloud
     (points.ply) and the novel-view loop of `plan` (`path_frames` poses reaching `sweep` along the clips)."""
@@ -83,7 +77,7 @@ def read_run_scene(run: str | Path, plan: Plan, path_frames: int, sweep: float) 
     gaussians = load_ply(run / "gaussians.ply", sh_degree=0)
     with torch.no_grad():
         rgbs = (SH_C0 * gaussians.sh[:, 0] + 0.5).clamp(0, 1).numpy()
-        scene_covariances = covariances(gaussians.quats.double().numpy(), gaussians.scales.double().numpy())
+        scene_covariances = world_covariances(gaussians.quats.double().numpy(), gaussians.scales.double().numpy())
         opacities = gaussians.opacities[:, None].numpy()
     c2w, K, width, height = read_transforms_json(run / "transforms.json")
     cloud = trimesh.load(run / "points.ply")

@@ -4,7 +4,16 @@ import numpy as np
 import pytest
 import torch
 
-from lift_core.splatting.gaussians import PLY_PROPERTIES, from_points, load_ply, save_ply, save_splat, sh_to_rgb
+from lift_core.cameras import axis_angle_to_rotmat, rotmat_to_quat_wxyz
+from lift_core.splatting.gaussians import (
+    PLY_PROPERTIES,
+    from_points,
+    load_ply,
+    save_ply,
+    save_splat,
+    sh_to_rgb,
+    world_covariances,
+)
 
 
 def grid_points(spacing=0.1, n=6):
@@ -69,3 +78,12 @@ def test_loading_something_else_is_a_clear_error(tmp_path):
     (tmp_path / "x.ply").write_text("not a ply")
     with pytest.raises(ValueError, match="not a PLY file"):
         load_ply(tmp_path / "x.ply")
+
+
+def test_covariances_rotate_the_scaled_axes():
+    scales = np.array([[1.0, 2.0, 3.0]])
+    R = axis_angle_to_rotmat([0, 0, 1], np.pi / 2)             # x -> y, y -> -x
+    q = rotmat_to_quat_wxyz(R)[None] * 3.0                     # any norm
+    expected = np.diag([4.0, 1.0, 9.0])                         # the x scale now along y and the y scale along x
+    np.testing.assert_allclose(world_covariances(q, scales)[0], expected, atol=1e-12)
+    np.testing.assert_allclose(world_covariances(np.array([[1.0, 0, 0, 0]]), scales)[0], np.diag([1.0, 4.0, 9.0]))

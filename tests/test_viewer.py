@@ -20,8 +20,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from lift_core.cameras import axis_angle_to_rotmat, make_c2w, rotmat_to_quat_wxyz
-from lift_core.viewer import GENERATED_COLOUR, RunScene, covariances, opening_pose
+from lift_core.cameras import make_c2w
+from lift_core.viewer import GENERATED_COLOUR, RunScene, opening_pose
 from tests.browser import WEB, Browser, require_chromium, require_web_package
 
 REPO = Path(__file__).resolve().parent.parent
@@ -83,15 +83,6 @@ def click_checkbox(browser: Browser, label: str) -> None:
         return [r.x + r.width / 2, r.y + r.height / 2];
     }})()""")
     browser.click(round(x), round(y))
-
-
-def test_covariances_rotate_the_scaled_axes():
-    scales = np.array([[1.0, 2.0, 3.0]])
-    R = axis_angle_to_rotmat([0, 0, 1], np.pi / 2)             # x -> y, y -> -x
-    q = rotmat_to_quat_wxyz(R)[None] * 3.0                     # any norm
-    expected = np.diag([4.0, 1.0, 9.0])                         # the x scale now along y and the y scale along x
-    np.testing.assert_allclose(covariances(q, scales)[0], expected, atol=1e-12)
-    np.testing.assert_allclose(covariances(np.array([[1.0, 0, 0, 0]]), scales)[0], np.diag([1.0, 4.0, 9.0]))
 
 
 def test_the_opening_view_is_behind_the_input_camera_and_frustums_fit_between_cameras():

@@ -13,6 +13,8 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from lift_core.cameras import quat_wxyz_to_rotmat
+
 SH_C0 = 0.28209479177387814
 SH_C1 = 0.4886025119029199
 SH_C2 = (1.0925484305920792, -1.0925484305920792, 0.31539156525252005, -1.0925484305920792, 0.5462742152960396)
@@ -46,6 +48,13 @@ class Gaussians:
     def colors(self, camera_centre: torch.Tensor) -> torch.Tensor:
         """RGB [N, 3] seen from `camera_centre` [3] (3DGS's SH evaluation: + 0.5, clamped at 0)."""
         return sh_to_rgb(self.sh, self.means - camera_centre, self.sh_degree)
+
+
+def world_covariances(quats_wxyz, scales):
+    """3D covariances R diag(s)^2 R^T [N, 3, 3] from rotations [N, 4] (w, x, y, z, any norm) and linear scales [N, 3]:
+    numpy arrays, or torch tensors (differentiable), like `quat_wxyz_to_rotmat`."""
+    M = quat_wxyz_to_rotmat(quats_wxyz) * scales[:, None, :]      # R S
+    return M @ (M.transpose(1, 2) if isinstance(M, torch.Tensor) else M.transpose(0, 2, 1))
 
 
 def rgb_to_sh_dc(rgb: torch.Tensor) -> torch.Tensor:

@@ -18,8 +18,8 @@ from dataclasses import dataclass
 
 import torch
 
-from lift_core.cameras import quat_wxyz_to_rotmat
 from lift_core.splatting.conventions import ALPHA_MAX, ALPHA_MIN, EPS_2D, NEAR, T_MIN
+from lift_core.splatting.gaussians import world_covariances
 
 
 @dataclass
@@ -67,9 +67,7 @@ def project(means, quats, scales, opacities, viewmat, K, width: int, height: int
     zs = torch.where(valid, z, torch.ones_like(z))
     fx, fy, cx, cy = K[0, 0], K[1, 1], K[0, 2], K[1, 2]
     means2d = torch.stack([fx * x / zs + cx, fy * y / zs + cy], -1)
-    R = quat_wxyz_to_rotmat(quats)
-    M = R * scales[:, None, :]                                   # R S
-    cov_world = M @ M.transpose(1, 2)
+    cov_world = world_covariances(quats, scales)
     cov_cam = R_w2c @ cov_world @ R_w2c.T
     # gsplat's Jacobian clamp: x/z and y/z limited to the image plus 30 % of the half field of view on each side, so
     # a Gaussian close to the camera plane but far outside the view does not blow up to cover the image.
