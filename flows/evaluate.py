@@ -1,8 +1,10 @@
 """The evaluation flows (docs/evaluation.md):
 
 - `evaluate_scene`: one dataset scene -> choose and store the views -> lift the input view (the `lift` flow) ->
-  align, refine the ground-truth poses, score -> one row (also written to <out>/scenes/<scene>.json);
-- `benchmark`: a dataset root and a scene list -> `evaluate_scene` per scene, `workers` at a time, each scene cached
+  align, refine the ground-truth poses, score -> one row (also written to <out>/scenes/<scene>/row.json); also the
+  `evaluate-scene` deployment, one run per scene when a benchmark fans out to a work pool;
+- `benchmark`: a dataset root and a scene list -> the `benchmark-scenes` subflow, one `scene-result` task per scene
+  (in this process `workers` at a time, on a Dask cluster, or each as an `evaluate-scene` deployment run), each cached
   as a whole (an interrupted benchmark runs only the scenes it had not finished), a failed scene recorded as a row with
   its error while the others go on -> results.parquet, summary.md, summary.html (each scene's row with its input,
   ground-truth view and render side by side, from <out>/scenes/<scene>/comparison.png) and Prefect table and

@@ -48,11 +48,10 @@ def require_chromium() -> None:
     require("chromium", chromium() is not None, "apt-get install chromium (Debian's package)")
 
 
-def require_web_package(name: str) -> Path:
-    """The installed npm package `name` of tests/web (its folder)."""
-    folder = WEB / "node_modules" / name
-    require(f"the npm package {name}", (folder / "package.json").is_file(), "npm ci --prefix tests/web")
-    return folder
+def require_web_package(name: str) -> None:
+    """Skip (or fail) the test without tests/web's npm package `name` installed."""
+    require(f"the npm package {name}", (WEB / "node_modules" / name / "package.json").is_file(),
+            "npm ci --prefix tests/web")
 
 
 class Browser:
