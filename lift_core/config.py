@@ -553,6 +553,11 @@ def _laid_over(under: dict, over: dict) -> dict:
     return out
 
 
+# The presets in configs/ that are settings for a lift, smallest first (ablation and bench-splat configure
+# benchmarks' training instead).
+LIFT_PRESETS = ("tiny", "cpu-small", "paper", "paper-viewcrafter")
+
+
 def load_config(source: str | Path) -> LiftConfig:
     """Return the LiftConfig of a YAML file path or of a preset name in configs/ (e.g. `cpu-small`)."""
     data, path = _config_data(source)

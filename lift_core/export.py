@@ -138,12 +138,21 @@ def render_path(gaussians: Gaussians, path: np.ndarray, K: np.ndarray, width: in
     return frames
 
 
-def write_mp4(path: str | Path, frames: np.ndarray, fps: int) -> None:
-    """Encode frames [F, H, W, 3] uint8 RGB as an MPEG-4 (mp4v) video; raise RuntimeError if OpenCV cannot."""
+# The codec of each container: OpenCV's pip wheels encode neither H.264 nor AV1, so an .mp4 is MPEG-4 part 2 (which
+# players and Prefect's UI play, browsers do not) and a .webm VP9 (which browsers play).
+VIDEO_CODECS = {".mp4": "mp4v", ".webm": "VP90"}
+
+
+def write_video(path: str | Path, frames: np.ndarray, fps: int) -> None:
+    """Encode frames [F, H, W, 3] uint8 RGB as a video in the container `path`'s suffix names (VIDEO_CODECS); raise
+    RuntimeError if OpenCV cannot."""
     F, H, W = frames.shape[:3]
-    writer = cv2.VideoWriter(str(path), cv2.VideoWriter_fourcc(*"mp4v"), fps, (W, H))
+    suffix = Path(path).suffix.lower()
+    if suffix not in VIDEO_CODECS:
+        raise ValueError(f"{path}: a video must be .mp4 or .webm")
+    writer = cv2.VideoWriter(str(path), cv2.VideoWriter_fourcc(*VIDEO_CODECS[suffix]), fps, (W, H))
     if not writer.isOpened():
-        raise RuntimeError(f"{path}: OpenCV cannot write mp4 video here (no FFMPEG backend)")
+        raise RuntimeError(f"{path}: OpenCV cannot write {suffix} video here (no FFMPEG backend)")
     for frame in frames:
         writer.write(cv2.cvtColor(frame, cv2.COLOR_RGB2BGR))
     writer.release()
@@ -168,7 +177,7 @@ def write_run_folder(root: str | Path, key: str, gaussians: Gaussians, video: np
     (root / "manifest.json").unlink(missing_ok=True)
     save_ply(gaussians, root / "gaussians.ply")
     save_splat(gaussians, root / "gaussians.splat")
-    write_mp4(root / "video.mp4", video, fps)
+    write_video(root / "video.mp4", video, fps)
     names = [f"frames/{v:04d}.png" for v in range(len(views))]
     for name, view in zip(names, views):
         cv2.imwrite(str(root / name), cv2.cvtColor(view, cv2.COLOR_RGB2BGR))
@@ -192,7 +201,7 @@ def write_run_folder(root: str | Path, key: str, gaussians: Gaussians, video: np
 def render_run(run: str | Path, config: LiftConfig, frames: int, width: int | None, sweep: float, fps: int,
                out: str | Path, on_frame=None) -> dict:
     """Render a run folder's Gaussians along its video loop (`frames` frames, `width` wide, default the run's) into the
-    mp4 `out`; return {"video", "frames", "size"}."""
+    video `out` (.mp4, or .webm for browsers); return {"video", "frames", "size"}."""
     run = Path(run)
     gaussians = load_ply(run / "gaussians.ply", sh_degree=config.training.sh_degree)
     c2w, K, W, H = read_transforms_json(run / "transforms.json")
@@ -201,5 +210,5 @@ def render_run(run: str | Path, config: LiftConfig, frames: int, width: int | No
     path = video_path(plan_trajectory(config.trajectory), c2w, frames, sweep)
     video = render_path(gaussians, path, scale_intrinsics(K, (W, H), (width, height)), width, height,
                         config.training.background, on_frame)
-    write_mp4(out, video, fps)
+    write_video(out, video, fps)
     return {"video": str(out), "frames": frames, "size": [width, height]}

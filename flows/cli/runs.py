@@ -189,6 +189,28 @@ def cmd_view(args) -> int:
     return 0
 
 
+def cmd_app(args) -> int:
+    """Serve the web page (flows.app) until Ctrl-C or SIGTERM; print the address first."""
+    import importlib.util
+    import socket
+
+    from tasks.workspace import default_workspace
+
+    if importlib.util.find_spec("gradio") is None:
+        raise UsageError("the app needs Gradio: pip install -e \".[app]\"")
+    with socket.socket() as probe:
+        probe.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)      # as uvicorn binds: closed connections are no use
+        try:
+            probe.bind((args.host, args.port))
+        except OSError as exc:
+            raise UsageError(f"--host {args.host} --port {args.port}: cannot listen there ({exc.strerror}); choose "
+                             "another port") from None
+    from flows.app import serve
+
+    serve(args.host, args.port, Path(args.workspace).expanduser() if args.workspace else default_workspace())
+    return 0
+
+
 def cmd_export(args) -> int:
     """Convert a run's (or any) 3DGS PLY to another format."""
     from lift_core.splatting.gaussians import load_ply, save_ply, save_splat
@@ -285,7 +307,8 @@ def add_parsers(sub) -> None:
     p.add_argument("--width", type=int, help="video width (height follows the aspect)")
     p.add_argument("--sweep", type=float, help="how far towards the clips' ends the loop reaches (0-1]")
     p.add_argument("--fps", type=int)
-    p.add_argument("--out", help="mp4 path (default: <run>/video-<frames>.mp4)")
+    p.add_argument("--out", help="video path, .mp4 or .webm (VP9, which browsers play; default: "
+                   "<run>/video-<frames>.mp4)")
     p.add_argument("--json", action="store_true")
     p.set_defaults(func=cmd_render)
 
@@ -295,6 +318,14 @@ def add_parsers(sub) -> None:
     p.add_argument("--host", default="127.0.0.1", help="address to listen on (default 127.0.0.1; 0.0.0.0 for "
                    "other machines)")
     p.set_defaults(func=cmd_view)
+
+    p = sub.add_parser("app", help="a web page: drop a photo, watch the lift, turn the Gaussians (Gradio; the app "
+                       "extra)")
+    p.add_argument("--port", type=int, default=7860, help="port to serve on (default 7860)")
+    p.add_argument("--host", default="127.0.0.1", help="address to listen on (default 127.0.0.1; 0.0.0.0 for "
+                   "other machines)")
+    p.add_argument("--workspace", help="workspace folder of the lifts (default: $LIFT3D_WORKSPACE or ~/.cache/lift3d)")
+    p.set_defaults(func=cmd_app)
 
     p = sub.add_parser("export", help="write a run's (or any 3DGS PLY's) Gaussians as .splat or PLY")
     p.add_argument("source", help="a lift run folder or a 3DGS PLY file")

@@ -13,7 +13,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from lift_core.cameras import quat_wxyz_to_rotmat
+from lift_core.cameras import quat_wxyz_to_rotmat, rotmat_to_quat_wxyz
 
 SH_C0 = 0.28209479177387814
 SH_C1 = 0.4886025119029199
@@ -106,6 +106,21 @@ def from_points(points: np.ndarray, colours: np.ndarray, initial_opacity: float 
     quats[:, 0] = 1.0
     logit = float(np.log(initial_opacity / (1 - initial_opacity)))
     return Gaussians(p, quats, torch.log(scale)[:, None].repeat(1, 3), torch.full((len(p),), logit), sh, 0)
+
+
+def transformed(g: Gaussians, R: np.ndarray, t: np.ndarray, s: float) -> Gaussians:
+    """The Gaussians moved by the similarity x -> s R x + t (R a rotation [3, 3], s > 0): means, orientations and
+    scales follow it. The colour keeps its DC band only (sh_degree 0): the view-dependent bands would need rotating
+    by their Wigner matrices, which nothing here computes. For showing a scene in a viewer that draws DC colour."""
+    R_t = torch.as_tensor(R, dtype=g.means.dtype)
+    w1, x1, y1, z1 = torch.as_tensor(rotmat_to_quat_wxyz(R), dtype=g.quats.dtype)
+    w2, x2, y2, z2 = g.quats.unbind(-1)
+    quats = torch.stack([w1 * w2 - x1 * x2 - y1 * y2 - z1 * z2, w1 * x2 + x1 * w2 + y1 * z2 - z1 * y2,
+                         w1 * y2 - x1 * z2 + y1 * w2 + z1 * x2, w1 * z2 + x1 * y2 - y1 * x2 + z1 * w2], -1)
+    sh = torch.zeros_like(g.sh)
+    sh[:, 0] = g.sh[:, 0]
+    return Gaussians(s * g.means @ R_t.T + torch.as_tensor(t, dtype=g.means.dtype), quats,
+                     g.log_scales + float(np.log(s)), g.opacity_logits.clone(), sh, 0)
 
 
 def save_ply(gaussians: Gaussians, path: str | Path) -> None:
