@@ -332,5 +332,5 @@ def test_a_second_request_waits_its_turn_and_stop_ends_a_running_lift(page, serv
     assert "finished stages are kept" in page.note()
 
     result = queued.result(timeout=120)                             # the queue moved on to the waiting request
-    assert re.search(r"(\d+) of \1 stages from the workspace's cache</p>", result[0]), result[0][:300]
+    assert re.search(r"(\d+) of \1 stages from the workspace", result[0]), result[0][:300]    # ' comes HTML-escaped
     assert Path(result[1]).suffix == ".ply"
