@@ -62,11 +62,13 @@ def api_post(api: str, path: str, body: dict) -> list[dict]:
 
 
 def test_deployments_run_on_a_server_and_the_benchmark_fans_scenes_out_to_both_workers(tmp_path, photo,
-                                                                                        small_benchmark):
+                                                                                        small_benchmark,
+                                                                                        own_server_env):
     port = free_port()
     api = f"http://127.0.0.1:{port}/api"
-    env = {**os.environ, "PREFECT_HOME": str(tmp_path / "home"), "PREFECT_API_URL": api, "LIFT3D_REPO": str(REPO),
-           "PREFECT_SERVER_ANALYTICS_ENABLED": "false", "PREFECT_LOGGING_LEVEL": "WARNING",
+    home_env, _ = own_server_env()                               # a migrated database: the server starts in half the time
+    env = {**home_env, "PREFECT_API_URL": api, "LIFT3D_REPO": str(REPO), "PREFECT_SERVER_ANALYTICS_ENABLED": "false",
+           "PREFECT_LOGGING_LEVEL": "WARNING",
            "PREFECT_WORKER_QUERY_SECONDS": "2"}                  # a worker polls for scheduled runs every 2 s
     started = []
 
