@@ -134,7 +134,7 @@ def progress_html(child: LiftChild, note: str = "") -> str:
     """The page's progress block: one row per stage with its newest progress line."""
     rows = "".join(f"<tr data-stage='{escape(stage)}'><td>{escape(stage)}</td><td><progress value='{done}' "
                    f"max='{max(total, 1)}'></progress></td><td>{escape(line.partition(': ')[2])}</td></tr>"
-                   for stage, (done, total, line) in child.stages.items())
+                   for stage, (done, total, line) in dict(child.stages).items())    # a copy: the reader adds rows
     return (f"<div id='lift-progress'><p>{escape(note)}</p><table>{rows}</table></div>" if rows or note else "")
 
 

@@ -66,7 +66,7 @@ def test_deployments_run_on_a_server_and_the_benchmark_fans_scenes_out_to_both_w
                                                                                         own_server_env):
     port = free_port()
     api = f"http://127.0.0.1:{port}/api"
-    home_env, _ = own_server_env()                               # a migrated database: the server starts in half the time
+    home_env, _ = own_server_env()                  # a migrated database: the server starts in half the time
     env = {**home_env, "PREFECT_API_URL": api, "LIFT3D_REPO": str(REPO), "PREFECT_SERVER_ANALYTICS_ENABLED": "false",
            "PREFECT_LOGGING_LEVEL": "WARNING",
            "PREFECT_WORKER_QUERY_SECONDS": "2"}                  # a worker polls for scheduled runs every 2 s

@@ -199,7 +199,7 @@ def cmd_app(args) -> int:
     if importlib.util.find_spec("gradio") is None:
         raise UsageError("the app needs Gradio: pip install -e \".[app]\"")
     with socket.socket() as probe:
-        probe.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)      # as uvicorn binds: closed connections are no use
+        probe.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)      # as uvicorn binds (closed connections: no)
         try:
             probe.bind((args.host, args.port))
         except OSError as exc:
