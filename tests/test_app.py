@@ -308,8 +308,6 @@ def test_what_is_not_a_photo_and_a_lift_that_fails_show_their_errors_and_the_app
 
 @pytest.mark.slow
 def test_a_second_request_waits_its_turn_and_stop_ends_a_running_lift(page, served, photo, tmp_path):
-    from gradio_client import Client, handle_file
-
     page.fresh()
     mirrored = tmp_path / "mirrored.png"                            # a photo the workspace has not lifted
     cv2.imwrite(str(mirrored), cv2.imread(str(photo))[:, ::-1])
@@ -317,20 +315,23 @@ def test_a_second_request_waits_its_turn_and_stop_ends_a_running_lift(page, serv
     page.choose("cpu-small")
     page.lift(lambda note: note.startswith("lifting") and page.progress()[1], timeout=120)
 
-    queued = Client(served["url"], verbose=False).submit(handle_file(str(photo)), "tiny", api_name="/lift")
-    deadline = time.monotonic() + 30
-    while (status := queued.status()).rank is None and time.monotonic() < deadline:
-        time.sleep(0.2)
-    assert status.rank == 0 and status.queue_size >= 1, status      # first in the queue, behind the page's lift
-    assert page.note().startswith("lifting")
+    other = Page(served["url"])                                      # a second visitor, while that lift runs
+    try:
+        other.upload(photo)
+        other.choose("tiny")
+        other.press("#lift")
+        other.wait_for("document.querySelector('#progress').innerText.includes('queue: 1/1')", 30)  # its place
+        assert page.note().startswith("lifting") and not other.note()
 
-    page.press("#stop")
-    pressed = time.monotonic()
-    page.wait_for("document.querySelector('#lift-progress p') && document.querySelector('#lift-progress p')"
-                  ".innerText.startsWith('stopped')", 60)
-    assert time.monotonic() - pressed < 15
-    assert "finished stages are kept" in page.note()
+        page.press("#stop")
+        pressed = time.monotonic()
+        page.wait_for("document.querySelector('#lift-progress p') && document.querySelector('#lift-progress p')"
+                      ".innerText.startsWith('stopped')", 60)
+        assert time.monotonic() - pressed < 15
+        assert "finished stages are kept" in page.note()
 
-    result = queued.result(timeout=120)                             # the queue moved on to the waiting request
-    assert re.search(r"(\d+) of \1 stages from the workspace", result[0]), result[0][:300]    # ' comes HTML-escaped
-    assert Path(result[1]).suffix == ".ply"
+        other.wait_for("document.querySelector('#lift-progress p') && document.querySelector('#lift-progress p')"
+                       ".innerText.startsWith('done')", 120)               # the queue moved on to it
+        assert re.search(r"; (\d+) of \1 stages from the workspace's cache$", other.note()), other.note()
+    finally:
+        other.close()
