@@ -8,6 +8,7 @@ from __future__ import annotations
 import json
 import re
 import signal
+import socket
 import subprocess
 import sys
 import time
@@ -55,6 +56,19 @@ def test_an_upload_is_checked_as_the_command_line_checks_an_image_and_kept_in_th
     with pytest.raises(ImageError, match="small.png: 30x20 is too small"):        # tiny's input.min_side is 32
         checked_photo(str(small), "tiny", tmp_path / "ws")
     assert sorted(p.name for p in (tmp_path / "ws" / "app" / "photos").rglob("*.png")) == ["holiday_snap.png"]
+
+
+def test_a_port_in_use_is_refused_with_the_fix(capsys, tmp_path):
+    from flows.cli import main
+
+    with socket.socket() as taken:
+        taken.bind(("127.0.0.1", 0))
+        taken.listen()
+        port = taken.getsockname()[1]
+        assert main(["app", "--port", str(port), "--workspace", str(tmp_path / "ws")]) == 2
+    assert f"--port {port}: cannot listen there (Address already in use); choose another port" in \
+        capsys.readouterr().err
+    assert not (tmp_path / "ws").exists()                        # refused before anything was written
 
 
 def test_a_webm_video_holds_the_frames_in_vp9(tmp_path):
