@@ -83,6 +83,11 @@ def test_render_and_export_commands_work_on_a_run_folder(first, tmp_path, capsys
     assert json.loads(capsys.readouterr().out.strip().splitlines()[-1])["size"] == [64, 48]
     video = cv2.VideoCapture(str(tmp_path / "v.mp4"))
     assert int(video.get(cv2.CAP_PROP_FRAME_COUNT)) == 5 and int(video.get(cv2.CAP_PROP_FRAME_WIDTH)) == 64
+    assert main(["render", str(out), "--frames", "3", "--width", "64", "--out", str(tmp_path / "v.webm")]) == 0
+    webm = cv2.VideoCapture(str(tmp_path / "v.webm"))               # VP9, which browsers play
+    assert int(webm.get(cv2.CAP_PROP_FOURCC)).to_bytes(4, "little") == b"VP90"
+    assert main(["render", str(out), "--out", str(tmp_path / "v.avi")]) == 2
+    assert "--out " + str(tmp_path / "v.avi") + ": a video path ends in .mp4 or .webm" in capsys.readouterr().err
     assert main(["export", str(out), "--format", "splat", "--out", str(tmp_path / "g.splat"), "--json"]) == 0
     assert (tmp_path / "g.splat").stat().st_size == 32 * gaussians
     assert main(["export", str(out / "gaussians.ply"), "--format", "ply", "--out", str(tmp_path / "g.splat")]) == 2

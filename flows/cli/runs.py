@@ -144,13 +144,16 @@ def _run_config(run: str):
 
 
 def cmd_render(args) -> int:
-    """Render a run folder's Gaussians along its video loop (another frame count or width if asked) into an mp4."""
-    from lift_core.export import render_run
+    """Render a run folder's Gaussians along its video loop (another frame count or width if asked) into an mp4 or
+    a WebM."""
+    from lift_core.export import VIDEO_CODECS, render_run
     from tasks.progress import ProgressBar
 
     config = _run_config(args.run)
     frames = args.frames or config.output.video_frames
     out = Path(args.out) if args.out else Path(args.run) / f"video-{frames}.mp4"
+    if out.suffix.lower() not in VIDEO_CODECS:
+        raise UsageError(f"--out {out}: a video path ends in {' or '.join(VIDEO_CODECS)}")
     try:
         result = render_run(args.run, config, frames, args.width, args.sweep or config.output.video_sweep,
                             args.fps or config.output.video_fps, out, ProgressBar("render"))
