@@ -49,16 +49,14 @@ REFRESH_SECONDS = 0.5        # how often the page's progress is redrawn while a 
 def usable_presets() -> list[tuple[str, str]]:
     """[(label, preset)] of the lift presets whose backends, checkpoints and device this machine has (what `lift3d
     doctor` checks), each label naming its weight-free stand-ins."""
-    from lift_core.pipeline import backend_report, configured_backends, unmet_requirements
+    from lift_core.pipeline import stand_in_stages, unmet_requirements
 
     found = []
     for name in LIFT_PRESETS:
         config = load_config(name)
         if unmet_requirements(config):
             continue
-        rows = backend_report(config)
-        stand_ins = [stage for stage, row in configured_backends(config).items()
-                     if rows[row]["why"] == "weight-free stand-in"]
+        stand_ins = stand_in_stages(config)
         found.append((f"{name}: weight-free stand-ins for {', '.join(stand_ins)}" if stand_ins else name, name))
     return found
 
