@@ -42,7 +42,7 @@ from lift_core.splatting.gaussians import load_ply, save_ply, transformed
 # A progress line of tasks.progress: "<stage>: <done>/<total> <unit>, ..."
 PROGRESS_LINE = re.compile(r"^(?P<stage>[\w][\w .-]*): (?P<done>\d+)/(?P<total>\d+) \w+")
 BUNDLED_PHOTO = Path(__file__).resolve().parent.parent / "docs" / "examples" / "coffee.png"
-MAX_UPLOAD = "64mb"          # Gradio refuses bigger uploads before they are written
+MAX_UPLOAD = "64mb"          # Gradio refuses bigger uploads (launch's max_file_size)
 REFRESH_SECONDS = 0.5        # how often the page's progress is redrawn while a lift runs
 
 
