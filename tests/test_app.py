@@ -241,6 +241,7 @@ def done(note: str) -> bool:
 @pytest.mark.slow
 def test_a_photo_lifts_on_the_page_and_again_from_the_cache(page, served, photo):
     page.upload(photo)
+    assert list((served["ws"] / "app" / "uploads").rglob("coffee.png"))    # Gradio's upload, in the workspace
     page.choose("tiny")
     seen = page.lift(done)
 
