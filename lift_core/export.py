@@ -139,7 +139,7 @@ def render_path(gaussians: Gaussians, path: np.ndarray, K: np.ndarray, width: in
 
 
 # The codec of each container: OpenCV's pip wheels encode neither H.264 nor AV1, so an .mp4 is MPEG-4 part 2 (which
-# players and Prefect's UI play, browsers do not) and a .webm VP9 (which browsers play).
+# video players play, browsers do not) and a .webm VP9 (which browsers play).
 VIDEO_CODECS = {".mp4": "mp4v", ".webm": "VP90"}
 
 
