@@ -31,5 +31,10 @@ COPY configs configs
 COPY prefect.yaml prefect.yaml
 RUN pip install -e ".[cuda,models]"
 
+# The CPU rasterizer's compiled kernels (scoring renders on the CPU): compiled here once, for the build machine's CPU,
+# into a folder the compose file keeps in a volume, so that containers on another CPU compile once and keep that too.
+ENV NUMBA_CACHE_DIR=/var/cache/lift3d/numba
+RUN python -c "from lift_core.splatting.rasterize import prepare_native; prepare_native()"
+
 VOLUME ["/checkpoints", "/workspace"]
 CMD ["prefect", "worker", "start", "--pool", "lift3d-process"]

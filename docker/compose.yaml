@@ -47,6 +47,7 @@ services:
     volumes:
       - ${LIFT3D_CHECKPOINTS:-./checkpoints}:/checkpoints:ro
       - ${LIFT3D_WORKSPACE_DIR:-./workspace}:/workspace
+      - numba-cache:/var/cache/lift3d/numba       # the compiled CPU kernels, kept across containers
     depends_on:
       - server
     deploy:
@@ -59,3 +60,4 @@ services:
 
 volumes:
   postgres:
+  numba-cache:

@@ -47,6 +47,7 @@ from lift_core.config import LiftConfig, settings_digest, with_overrides
 from lift_core.evaluation.datasets import DatasetError, not_scenes, read_scene, scene_folders
 from lift_core.evaluation.methods import BASELINES, camera_json
 from lift_core.evaluation.results import summarize, to_html, to_markdown, write_parquet
+from tasks.accelerator import cpu_threads, scene_threads
 from tasks.evaluation import (
     SCENE,
     method_source,
@@ -133,6 +134,11 @@ def evaluate_scene(dataset: str, folder: str, options: EvaluateOptions = Evaluat
 
 
 def _evaluate_scene(dataset: str, folder: str, options: EvaluateOptions) -> dict:
+    with cpu_threads(options.threads) as threads:
+        return _evaluate_on_threads(dataset, folder, options.model_copy(update={"threads": threads}))
+
+
+def _evaluate_on_threads(dataset: str, folder: str, options: EvaluateOptions) -> dict:
     started = time.perf_counter()
     config = options.resolve()
     ws = Workspace.open(options.workspace)
@@ -142,7 +148,7 @@ def _evaluate_scene(dataset: str, folder: str, options: EvaluateOptions) -> dict
     scene_out = scene_folder(results_dir(options, ws), scene.name, method)
     _share_input(ws, views, results_dir(options, ws) / "inputs", scene.name, config)
     head = {"dataset": dataset, "scene": scene.name, "method": method, **_config_columns(config, options),
-            "status": "ok", "error": None, "worker": _worker()}
+            "status": "ok", "error": None, "worker": _worker(), "threads": options.threads}
     if options.baseline or options.gaussians:
         source = {"baseline": options.baseline} if options.baseline else method_source(options.gaussians, scene.name)
         scored = time.perf_counter()
@@ -157,7 +163,7 @@ def _evaluate_scene(dataset: str, folder: str, options: EvaluateOptions) -> dict
         return _write_row(scene_out, row)
     focal = [f"generation.fov_x_deg={views.facts['fov_x_deg']:.6f}"] if config.evaluation.known_focal else []
     lift_options = LiftOptions(config=options.config, set=[*options.set, *focal], workspace=ws.root,
-                               out=str(scene_out / "lift"))
+                               out=str(scene_out / "lift"), threads=options.threads)
     lifted = time.perf_counter()
     report = lift(views.facts["input_png"], lift_options)
     seconds_lift = time.perf_counter() - lifted
@@ -334,6 +340,8 @@ def _benchmark(dataset: str, root: str, scenes: list[str] | None, options: Evalu
                                                str(exc))]
     todo = {name: item for name, item in outcome.items() if isinstance(item, tuple)}
     runner = _task_runner(workers, dask, scene_deployment, len(todo) * (1 + len(BASELINES) * baselines))
+    if not (dask or scene_deployment):        # the scenes share this process's cores; elsewhere each host decides
+        options = options.model_copy(update={"threads": scene_threads(options.threads, workers or 1)})
     done = run_scenes.with_options(task_runner=runner)(dataset, todo, options, scene_deployment, baselines,
                                                        return_state=True)
     if not done.is_completed():

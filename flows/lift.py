@@ -22,6 +22,7 @@ from pydantic import BaseModel, Field
 from lift_core.config import LiftConfig, load_config, with_overrides
 from lift_core.images import read_input_image
 from lift_core.trajectory import Plan, plan_trajectory
+from tasks.accelerator import cpu_threads
 from tasks.outputs import export, render_video
 from tasks.progress import ProgressBar, run_stoppable
 from tasks.report import build_report, report_pictures, write_report
@@ -55,6 +56,8 @@ class RunOptions(BaseModel):
     set: list[str] = Field(default_factory=list, description="overrides, key.path=value (YAML values)")
     workspace: str | None = Field(default=None, description="workspace folder (default $LIFT3D_WORKSPACE or "
                                   "~/.cache/lift3d); runs sharing one reuse each other's finished stages")
+    threads: int | None = Field(default=None, ge=1, description="CPU threads of one scene's torch and numba work "
+                                "(default: the cores this process may use divided by the scenes it runs at once)")
 
     def resolve(self) -> LiftConfig:
         """The config with the overrides applied."""
@@ -133,6 +136,11 @@ def lift(image: str, options: LiftOptions = LiftOptions()) -> dict:
 
 
 def _lift(image: str, options: LiftOptions) -> dict:
+    with cpu_threads(options.threads) as threads:
+        return _lift_on_threads(image, options, threads)
+
+
+def _lift_on_threads(image: str, options: LiftOptions, threads: int) -> dict:
     started = time.perf_counter()
     config = options.resolve()
     _, digest = read_input_image(image, config.input.min_side, config.input.max_side)
@@ -157,7 +165,7 @@ def _lift(image: str, options: LiftOptions) -> dict:
             "calibrated": calibrated, "gaussians": gaussians, "video": video, "export": files}
     report = build_report({"source": Path(image).name, "digest": digest, **inp.facts}, config, plan.summary(),
                           log.rows, refs, training_log, ws.root, time.perf_counter() - started)
-    report["out"] = str(out)
+    report["out"], report["threads"] = str(out), threads
     write_report(report, out, report_pictures(ws, refs, plan, training_log))
     return report
 

@@ -10,7 +10,8 @@ Every view is indexed as in the trajectory plan (view 0 = the input image, c2w =
 from __future__ import annotations
 
 import functools
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
+from contextlib import contextmanager
 from dataclasses import dataclass
 
 import numpy as np
@@ -39,6 +40,24 @@ from lift_core.splatting.losses import LPIPS
 from lift_core.splatting.render import View
 from lift_core.splatting.trainer import Trainer, scene_extent, training_device
 from lift_core.trajectory import Clip, Plan, camera_path_poses
+
+
+@contextmanager
+def cpu_threads(n: int) -> Iterator[None]:
+    """Within: torch's and numba's work started from this thread runs on `n` threads (numba: at most its pool, the
+    machine's cores); other threads keep theirs, and this thread's come back after. (torch keeps the setting per
+    thread too, and a thread started meanwhile inherits it.)"""
+    from lift_core.splatting import native
+
+    before = torch.get_num_threads(), native.threads()
+    torch.set_num_threads(n)
+    native.set_threads(n)
+    try:
+        yield
+    finally:
+        torch.set_num_threads(before[0])
+        if before[1] is not None:
+            native.set_threads(before[1])
 
 
 def input_K(config: LiftConfig) -> np.ndarray:

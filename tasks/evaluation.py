@@ -24,6 +24,7 @@ from lift_core import pipeline
 from lift_core.config import LiftConfig
 from lift_core.evaluation import methods, protocol
 from lift_core.evaluation.datasets import read_scene
+from tasks.accelerator import rasterizer_ready
 from tasks.progress import ProgressBar
 from tasks.stages import PERSIST, read_gaussians
 from tasks.workspace import StageCache, StageRef, Workspace
@@ -107,6 +108,7 @@ def read_views(ws: Workspace, ref: StageRef) -> tuple[list[protocol.EvalView], n
 def score_scene(ws: Workspace, views: StageRef, gaussians: StageRef, config: LiftConfig) -> dict:
     """Align, refine and score the ground-truth views against the lift's Gaussians (protocol steps 3-5)."""
     chosen, points, g, background = _scene_inputs(ws, views, gaussians, config)
+    rasterizer_ready()
     return protocol.evaluate_views(g, pipeline.input_K(config), chosen, points, config.evaluation, background,
                                    ProgressBar("refinement", get_run_logger(), "step"))
 
@@ -168,6 +170,7 @@ def score_method(ws: Workspace, views: StageRef, source: dict, config: LiftConfi
     if source.get("baseline") == "input-copy":
         return {**methods.input_copy_scores(chosen, config.evaluation.lpips_nets), "gaussians": 0}
     g, camera, background = _method_inputs(chosen, source, config)
+    rasterizer_ready()
     scores = protocol.evaluate_views(g, camera.K, chosen, points, config.evaluation, background,
                                      ProgressBar("refinement", get_run_logger(), "step"), camera.c2w)
     return {**scores, "gaussians": len(g)}

@@ -14,6 +14,7 @@ from lift_core import pipeline
 from lift_core.config import LiftConfig
 from lift_core.export import write_run_folder
 from lift_core.trajectory import Plan
+from tasks.accelerator import rasterizer_ready
 from tasks.progress import ProgressBar
 from tasks.stages import PERSIST, file_part, read_array, read_gaussians, read_registration, read_views, trajectory_parts
 from tasks.workspace import StageCache, StageRef, Workspace
@@ -31,6 +32,7 @@ def render_video(ws: Workspace, image: StageRef, gaussians: StageRef, registrati
     `frames` [F, H, W, 3] uint8 and `path` [F, 4, 4] (OpenCV c2w)."""
     key = RENDER.key(locals())
     (g, _), reg = read_gaussians(ws, gaussians), read_registration(ws, registration)
+    rasterizer_ready(config.training)
     frames, path = pipeline.novel_view_video(g, reg, plan, config, ProgressBar("video", get_run_logger(), "frame"))
     store, group = ws.store(), ws.group(image.image, "video", key)
     store.write_array(group, "frames", frames)

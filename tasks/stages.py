@@ -23,7 +23,7 @@ from lift_core.matching.base import PairPointmaps, ViewChunk
 from lift_core.splatting.gaussians import PARAMS, Gaussians
 from lift_core.store import Store
 from lift_core.trajectory import Plan
-from tasks.accelerator import holding
+from tasks.accelerator import cpu_threads, holding, rasterizer_ready
 from tasks.progress import ProgressBar, check_stop
 from tasks.workspace import StageCache, StageRef, Workspace, digest
 
@@ -125,7 +125,7 @@ def generate_clip(ws: Workspace, image: StageRef, anchor: StageRef, clip_id: str
     anchor_frame = read_array(store, anchor, "image") if anchor.stage == "input" else \
         read_array(store, anchor, "frames")[-1]
     check_stop()
-    with holding(pipeline.stage_devices(config, "clip")):
+    with cpu_threads(), holding(pipeline.stage_devices(config, "clip")):     # it runs in the lift's thread runner
         frames, facts = pipeline.generate_clip(plan, clip, anchor_frame, config,
                                                ProgressBar(f"clip {clip.id}", get_run_logger(), "step"))
     group = ws.group(image.image, "clip", key)
@@ -284,6 +284,7 @@ def train(ws: Workspace, image: StageRef, clips: list[StageRef], registration: S
     if warning:
         logger.warning(warning)
     checkpoint = ws.checkpoints / f"{key}.pt"
+    rasterizer_ready(config.training)
     with holding(pipeline.stage_devices(config, "training")):
         gaussians, log = pipeline.train_gaussians(views, reg, depth, plan, config.training, checkpoint,
                                                   ProgressBar("training", logger), lpips)

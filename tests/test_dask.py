@@ -14,6 +14,7 @@ from pathlib import Path
 import pyarrow.parquet as pq
 import pytest
 
+from tasks.accelerator import machine_cores
 from tests.processes import wait_for
 from tests.small_benchmark import assert_same_scores, cli_settings, write_scene
 
@@ -69,6 +70,7 @@ def test_scenes_run_on_the_cluster_and_a_killed_worker_leaves_only_its_unfinishe
     assert code == 0 and summary["scenes"] == 3 and summary["failed"] == 0
     workers = set(client.scheduler_info()["workers"])
     assert {r["worker"] for r in rows} == workers and len(workers) == 2      # both workers took scenes
+    assert {r["threads"] for r in rows} == {max(1, machine_cores() // 2)}     # two one-thread workers on one host
     assert_same_scores(rows, local_rows)
     table = pq.read_table(out / "results.parquet").to_pylist()
     assert {r["scene"]: r["worker"] for r in table} == {r["scene"]: r["worker"] for r in rows}

@@ -22,6 +22,9 @@ def test_compose_runs_postgres_a_prefect_server_on_it_and_a_gpu_worker():
     assert worker["environment"]["PREFECT_API_URL"] == "http://server:4200/api"
     assert (REPO / "docker" / worker["build"]["context"] / worker["build"]["dockerfile"]).is_file()
     assert any(v.endswith(":/checkpoints:ro") for v in worker["volumes"])
+    cache = re.search(r"^ENV NUMBA_CACHE_DIR=(\S+)", (REPO / "docker" / "Dockerfile").read_text(), flags=re.M)[1]
+    assert f"numba-cache:{cache}" in [v.split("#")[0].strip() for v in worker["volumes"]]     # compiled kernels kept
+    assert "numba-cache" in compose["volumes"]
     assert worker["deploy"]["resources"]["reservations"]["devices"][0]["capabilities"] == ["gpu"]
     pool = yaml.safe_load((REPO / "prefect.yaml").read_text())["deployments"][0]["work_pool"]["name"]
     assert f"--pool {pool}" in worker["command"]
@@ -36,3 +39,4 @@ def test_worker_image_copies_only_paths_that_exist_and_installs_the_cuda_and_mod
     assert copied and all((REPO / path).exists() for path in copied)
     assert 'pip install -e ".[cuda,models]"' in dockerfile
     assert "torch==" in dockerfile.split('pip install -e')[0]        # torch pinned before the project
+    assert "prepare_native()" in dockerfile.split("ENV NUMBA_CACHE_DIR=")[1]        # kernels compiled into the cache

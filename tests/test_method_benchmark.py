@@ -15,14 +15,15 @@ import pytest
 from flows.cli import main
 from flows.evaluate import EvaluateOptions, run_benchmark
 from lift_core.evaluation.methods import read_camera
+from tasks.accelerator import machine_cores
 from tests.small_benchmark import CONFIG, SCORES, SETTINGS
 
 pytestmark = pytest.mark.slow
 
 
-def benchmark(root, ws, out, scenes=None, baselines=False, **options):
+def benchmark(root, ws, out, scenes=None, baselines=False, workers=None, **options):
     result, error = run_benchmark("synthetic", str(root), scenes, EvaluateOptions(
-        config=CONFIG, set=SETTINGS, workspace=str(ws), out=str(out), **options), baselines=baselines)
+        config=CONFIG, set=SETTINGS, workspace=str(ws), out=str(out), **options), workers, baselines=baselines)
     assert error is None, error
     return result
 
@@ -45,8 +46,12 @@ def test_a_lifts_gaussians_score_the_same_through_gaussians_and_compare_shows_ev
     kept = pq.read_table(tmp_path / "again" / "results.parquet").to_pylist()
     assert len({r["config_digest"] for r in kept}) == 2 and {r["config"] for r in kept} == {CONFIG}
     assert sum("evaluation.refine_iterations=2" in r["overrides"] for r in kept) == 1
-    ours = benchmark(root, ws, tmp_path / "ours", baselines=True, gaussians=str(out / "gaussians"), method="ours")
+    # Two at a time: each scores on half the cores, its refinement's kernels launched beside the other's.
+    ours = benchmark(root, ws, tmp_path / "ours", baselines=True, workers=2, gaussians=str(out / "gaussians"),
+                     method="ours")
     rows = {(r["scene"], r["method"]): r for r in ours["rows"]}
+    assert {r["threads"] for r in ours["rows"]} == {max(1, machine_cores() // 2)}
+    assert {r["threads"] for r in lifted} == {machine_cores()}
     assert sorted(rows) == sorted((f"scene{i}", m) for i in range(3) for m in ("ours", "input-copy", "plane"))
     for own in lifted:
         again = rows[(own["scene"], "ours")]

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import argparse
 import json
 import sys
 from pathlib import Path
@@ -22,7 +23,8 @@ def cmd_lift(args) -> int:
         refuse_unmet(config)
         from flows.lift import LiftOptions, run_lift
 
-        options = LiftOptions(config=args.config, set=args.set or [], workspace=args.workspace, out=args.out)
+        options = LiftOptions(config=args.config, set=args.set or [], workspace=args.workspace, out=args.out,
+                              threads=args.threads)
         server.ready()
         report, error = run_lift(args.image, options, args.workers)
     if report is None and (code := stopped("lift", error, args.json)) is not None:
@@ -73,7 +75,7 @@ def cmd_evaluate(args) -> int:
 
         options = EvaluateOptions(config=args.config, set=args.set or [], workspace=args.workspace, out=args.out,
                                   gaussians=str(Path(args.gaussians).resolve()) if args.gaussians else None,
-                                  method=args.method)
+                                  method=args.method, threads=args.threads)
         server.ready()
         result, error = run_benchmark(args.dataset, str(Path(args.root).resolve()), scenes, options, args.workers,
                                       args.dask, args.scene_deployment, args.baselines)
@@ -252,6 +254,12 @@ def cmd_doctor(args) -> int:
     return 0
 
 
+def _threads(value: str) -> int:
+    if not value.isdigit() or int(value) < 1:
+        raise argparse.ArgumentTypeError(f"{value!r}: a whole number of threads, 1 or more")
+    return int(value)
+
+
 def add_parsers(sub) -> None:
     p = sub.add_parser("lift", help="lift one image to 3D Gaussians (the lift flow)")
     p.add_argument("image", help="the photo (8-bit RGB PNG or JPEG)")
@@ -261,6 +269,8 @@ def add_parsers(sub) -> None:
     p.add_argument("--out", help="run folder (default: <workspace>/runs/<image stem>-<digest>)")
     p.add_argument("--workspace", help="workspace folder (default: $LIFT3D_WORKSPACE or ~/.cache/lift3d)")
     p.add_argument("--workers", type=int, help="parallel tasks (default 4)")
+    p.add_argument("--threads", type=_threads, help="CPU threads of torch and numba (default: the cores this process "
+                   "may use)")
     p.add_argument("--json", action="store_true")
     p.set_defaults(func=cmd_lift)
 
@@ -273,6 +283,9 @@ def add_parsers(sub) -> None:
                    "evaluation.refine_iterations=200 (repeatable)")
     p.add_argument("--workers", type=int, help="scenes evaluated at once (default 1; with --scene-deployment, "
                    "child runs in flight, default all)")
+    p.add_argument("--threads", type=_threads, help="CPU threads of torch and numba per scene (default: the cores "
+                   "this process may use divided by --workers; on Dask workers, by the worker's threads; in "
+                   "deployment runs, each run's machine's cores)")
     p.add_argument("--dask", metavar="ADDRESS", help="run the scenes on the Dask cluster whose scheduler is at "
                    "ADDRESS, e.g. tcp://10.0.0.5:8786 (needs the dask extra)")
     p.add_argument("--scene-deployment", metavar="NAME", help="run each scene as a run of this deployment on its "

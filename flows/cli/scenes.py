@@ -2,12 +2,20 @@
 
 from __future__ import annotations
 
+import argparse
 import sys
 import time
 from pathlib import Path
 
 from flows.cli.common import UsageError, config_of, emit, trajectory_of
 from lift_core.config import load_config, validate_settings, with_overrides
+
+
+def _size(value: str) -> tuple[int, int]:
+    parts = value.lower().split("x")
+    if len(parts) > 2 or not all(p.isdigit() for p in parts):
+        raise argparse.ArgumentTypeError(f"{value!r}: N or WxH in pixels, e.g. 256 or 1024x576")
+    return int(parts[0]), int(parts[-1])
 
 
 def cmd_plan(args) -> int:
@@ -50,9 +58,10 @@ def cmd_synth(args) -> int:
     if (out / "images").is_dir() and any((out / "images").iterdir()) and not args.overwrite:
         raise UsageError(f"--out {out}: already holds images; choose another folder or pass --overwrite")
     start = time.perf_counter()
+    width, height = args.size
     meta = write_scene_folder(out, validate_settings(SceneSettings, {"seed": args.scene}, "--scene"),
                               trajectory_of(args.plan),
-                              validate_settings(RenderSettings, {"width": args.size, "height": args.size}, "--size"))
+                              validate_settings(RenderSettings, {"width": width, "height": height}, "--size"))
     emit({"out": str(out), "views": meta["views"], "seconds": round(time.perf_counter() - start, 3)}, args.json)
     return 0
 
@@ -117,7 +126,8 @@ def add_parsers(sub) -> None:
     p.add_argument("--scene", type=int, default=0, help="scene number (its seed)")
     p.add_argument("--out", required=True, help="output folder")
     p.add_argument("--plan", default="tiny", help="trajectory preset whose views are rendered")
-    p.add_argument("--size", type=int, default=256, help="square image size in pixels")
+    p.add_argument("--size", type=_size, default=(256, 256), help="image size in pixels: N (square) or WxH, e.g. "
+                   "1024x576 (default 256)")
     p.add_argument("--overwrite", action="store_true", help="replace images already in --out")
     p.add_argument("--json", action="store_true")
     p.set_defaults(func=cmd_synth)

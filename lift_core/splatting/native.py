@@ -16,21 +16,26 @@ gsplat's CUDA kernel does: with g_k = dL/dC . c_k + dL/dA + dL/dD z_k and S_k = 
 dL/dalpha_k = T_k g_k - S_k / (1 - alpha_k). Gradients are written per list entry (an entry belongs to one tile, so
 threads never share one) and summed per Gaussian. The projection's backward is written out in `_project_backward`.
 
-The kernels compile on first use (a few seconds) and are cached by numba next to this file or in the user's cache.
-One kernel runs at a time in a process (`_LAUNCH`): each already takes every core numba has, and numba's `workqueue`
-threading layer (the one left where neither TBB nor OpenMP is installed) aborts the process when two threads launch at
-once, as two scenes or clips rendering side by side would.
+The kernels compile on a process's first use (`rasterize.prepare_native`) and numba caches them: next to this file when its
+folder is writable, else in the user's cache, or in NUMBA_CACHE_DIR when set (docs/performance.md, "One CPU budget").
+A kernel runs on as many threads as the launching thread's numba setting allows (`set_threads`: per thread, so each
+scene of a benchmark runs on its own share of the cores). Kernels from several threads run at once on numba's
+thread-safe threading layers (TBB, or OpenMP, which numba's wheels use where the system has libgomp); on its
+`workqueue` layer, the one left where neither loads, two launches at once abort the process, so there they take
+turns (`_LAUNCH`).
 Without numba, `available()` is False and `training.rasterizer: auto` uses the torch backend.
 """
 
 from __future__ import annotations
 
 import threading
+from contextlib import AbstractContextManager, nullcontext
 
 import numpy as np
 import torch
 
 try:
+    import numba
     from numba import njit, prange
 except ImportError:                 # the torch backend is used instead (rasterize.resolve_backend warns once)
     njit = None
@@ -40,11 +45,58 @@ from lift_core.splatting.conventions import ALPHA_MAX, ALPHA_MIN, EPS_2D, NEAR, 
 # exp(power) < 1/255 below this, so alpha = opacity * exp(power) < 1/255 whatever the opacity (<= 1): such a
 # Gaussian is skipped without computing the exponential (ln(1/255) = -5.5413).
 POWER_MIN = -5.5414
-_LAUNCH = threading.Lock()          # one kernel at a time in the process (module docstring)
+_LAUNCH = threading.Lock()          # kernels take turns under numba's workqueue layer (module docstring)
+_THREADSAFE: bool | None = None     # whether numba's threading layer is thread-safe; None until its first launch
 
 
 def available() -> bool:
     return njit is not None
+
+
+def _launching() -> AbstractContextManager:
+    """What a kernel launch holds: nothing on a thread-safe threading layer, `_LAUNCH` on workqueue and before
+    numba's first parallel launch in the process (which chooses the layer)."""
+    global _THREADSAFE
+    if _THREADSAFE is None:
+        try:
+            _THREADSAFE = numba.threading_layer() != "workqueue"
+        except ValueError:          # no parallel kernel has run yet
+            return _LAUNCH
+    return nullcontext() if _THREADSAFE else _LAUNCH
+
+
+def threading_layer() -> str | None:
+    """numba's threading layer in this process ("tbb", "omp" or "workqueue"), None before its first parallel launch
+    or without numba."""
+    if njit is None:
+        return None
+    try:
+        return numba.threading_layer()
+    except ValueError:
+        return None
+
+
+def threads() -> int | None:
+    """The threads a kernel launched from this thread runs on; None without numba."""
+    return numba.get_num_threads() if njit is not None else None
+
+
+def set_threads(n: int) -> None:
+    """Run the kernels this thread launches on `n` threads (at most numba's pool, NUMBA_NUM_THREADS, which is the
+    machine's cores unless set before numba is imported); other threads keep their own setting."""
+    if njit is not None:
+        numba.set_num_threads(max(1, min(n, numba.config.NUMBA_NUM_THREADS)))
+
+
+def cache_dir() -> str | None:
+    """Where numba keeps the compiled kernels; None without numba."""
+    return _forward.stats.cache_path if njit is not None else None
+
+
+def compiled_here() -> bool:
+    """Whether this process compiled some kernel instead of loading it from numba's cache."""
+    kernels = (_forward, _backward, _fill, _sum_entries, _project_forward, _project_backward) if njit else ()
+    return any(k.stats.cache_misses for k in kernels)
 
 
 if njit is not None:
@@ -385,7 +437,7 @@ def bin_tiles(proj, vis, x0, x1, y0, y1, tiles_x: int, tiles_y: int, tile: int, 
     near to far, without the tiles of its range where a Gaussian's alpha stays below 1/255."""
     order = torch.argsort(proj.depths.detach()[vis], stable=True).numpy()
     arrays = [t.contiguous().numpy() for t in (vis, x0, x1, y0, y1)]
-    with _LAUNCH:
+    with _launching():
         gauss, offsets, counts = _fill(arrays[0], order, *arrays[1:], tiles_x, tiles_x * tiles_y, _np(proj.means2d),
                                        _np(proj.conics), _np(proj.opacities), tile, width, height)
     return torch.from_numpy(gauss), torch.from_numpy(offsets), torch.from_numpy(counts)
@@ -408,7 +460,7 @@ class _Composite(torch.autograd.Function):
         depth = np.zeros((height, width))
         final_t = np.ones((height, width))
         last = np.zeros((height, width), np.int64)
-        with _LAUNCH:
+        with _launching():
             _forward(*arrays, gauss, offsets, counts, width, height, tile, tiles_x, rgb, acc, depth, final_t, last)
         ctx.saved = (arrays, gauss, offsets, counts, width, height, tile, tiles_x, final_t, last)
         dtype = means2d.dtype
@@ -420,7 +472,7 @@ class _Composite(torch.autograd.Function):
         entries = np.empty((len(gauss), 10))   # per list entry: means2d (2), conics (3), opacity, colour (3), depth
         gradients = _np(g_rgb), _np(g_acc), _np(g_depth)
         total = np.zeros((len(arrays[0]), 10))
-        with _LAUNCH:
+        with _launching():
             _backward(*arrays, gauss, offsets, counts, width, height, tile, tiles_x, final_t, last, *gradients, entries)
             _sum_entries(gauss, entries, total)
         total = torch.from_numpy(total).to(g_rgb.dtype)
@@ -447,7 +499,7 @@ class _Project(torch.autograd.Function):
         camera = (vm[:3, :3].copy(), vm[:3, 3].copy(), k[0, 0], k[1, 1], k[0, 2], k[1, 2], width, height)
         n = len(arrays[0])
         means2d, conics, depths, radii = np.zeros((n, 2)), np.zeros((n, 3)), np.zeros(n), np.zeros(n, np.int64)
-        with _LAUNCH:
+        with _launching():
             _project_forward(*arrays, *camera, means2d, conics, depths, radii)
         ctx.saved = (arrays, camera)
         ctx.mark_non_differentiable(radii_t := torch.from_numpy(radii))
@@ -462,7 +514,7 @@ class _Project(torch.autograd.Function):
         want_view = bool(ctx.needs_input_grad[3])
         d_view = np.zeros(((n + CHUNK - 1) // CHUNK if want_view else 0, 3, 4))
         gradients = _np(g_means2d), _np(g_conics), _np(g_depths)
-        with _LAUNCH:
+        with _launching():
             _project_backward(*arrays, *camera, *gradients, d_means, d_quats, d_scales, want_view, d_view)
         dtype = g_means2d.dtype
         view = None

@@ -13,6 +13,8 @@ z-depth (sum of z * weight / alpha). Gradients come from autograd.
 
 from __future__ import annotations
 
+import threading
+import time
 import warnings
 from dataclasses import dataclass
 
@@ -311,6 +313,33 @@ def resolve_backend(name: str) -> str:
 
 
 _WARNED = False
+_PREPARED = threading.Lock()        # held while prepare_native runs; _PREPARED_DONE once it has
+_PREPARED_DONE = False
+
+
+def prepare_native() -> float | None:
+    """Make the native rasterizer's kernels ready in this process, once, by rendering two Gaussians and taking their
+    gradient: numba loads each kernel from its cache (`native.cache_dir()`) or, where the cache holds none for this
+    numba, Python and CPU, compiles it. Return the seconds that took when a kernel was compiled; None when all came
+    from the cache, on every later call (callers meanwhile wait for the first) and without numba."""
+    from lift_core.splatting import native
+
+    global _PREPARED_DONE
+    if not native.available():
+        return None
+    with _PREPARED:
+        if _PREPARED_DONE:
+            return None
+        started = time.perf_counter()
+        f64 = {"dtype": torch.float64}
+        viewmat = torch.eye(4, **f64, requires_grad=True)            # the camera's gradient has a kernel of its own
+        means = torch.tensor([[0.0, 0.0, 2.0], [0.1, 0.0, 3.0]], **f64, requires_grad=True)
+        K = torch.tensor([[8.0, 0.0, 8.0], [0.0, 8.0, 8.0], [0.0, 0.0, 1.0]], **f64)
+        out = rasterize_native(means, torch.tensor([[1.0, 0.0, 0.0, 0.0]] * 2, **f64), torch.full((2, 3), 0.1, **f64),
+                               torch.full((2,), 0.9, **f64), torch.full((2, 3), 0.5, **f64), viewmat, K, 16, 16)
+        (out.rgb.sum() + out.depth.sum()).backward()
+        _PREPARED_DONE = True
+        return time.perf_counter() - started if native.compiled_here() else None
 
 
 def rasterize_gsplat(means, quats, scales, opacities, colors, viewmat, K, width: int, height: int,
