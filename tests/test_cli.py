@@ -75,6 +75,10 @@ def test_synth_writes_images_depth_and_cameras(tmp_path, capsys):
     depth = np.load(out / "depth" / "0000.npy")
     assert depth.shape == (64, 64) and depth.min() > 0
     assert len(list((out / "images").glob("*.png"))) == 13
+    wide = tmp_path / "wide"                        # WxH: the paper's 16:9 frames
+    assert main(["synth", "--scene", "2", "--out", str(wide), "--size", "48x32"]) == 0
+    assert np.load(wide / "depth" / "0000.npy").shape == (32, 48)
+    assert {c.width for c in read_colmap_text(wide / "sparse" / "0").cameras.values()} == {48}
     # A second run into the same folder must not overwrite what is there.
     assert main(["synth", "--scene", "3", "--out", str(out), "--size", "64"]) == 2
     assert "already holds images" in capsys.readouterr().err
