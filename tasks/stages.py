@@ -265,7 +265,7 @@ def calibrate_depth(ws: Workspace, image: StageRef, mono: StageRef, registration
 
 # --- stage 4: training ------------------------------------------------------------------------------------------------
 
-TRAIN = StageCache(stage="gaussians", version="1",
+TRAIN = StageCache(stage="gaussians", version="2",
                    parts=lambda p: [p["registration"].key, p["calibrated"].key, *trajectory_parts(p["config"]),
                                     p["config"].training])
 

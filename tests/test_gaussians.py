@@ -8,6 +8,7 @@ from lift_core.cameras import axis_angle_to_rotmat, rotmat_to_quat_wxyz
 from lift_core.splatting.gaussians import (
     PLY_PROPERTIES,
     from_points,
+    knn_mean_distance,
     load_ply,
     save_ply,
     save_splat,
@@ -29,6 +30,33 @@ def test_initialisation_from_points_follows_3dgs():
     assert torch.allclose(g.scales[torch.from_numpy(inner)], torch.full((int(inner.sum()), 3), 0.1), atol=1e-6)
     assert torch.allclose(g.opacities, torch.full((len(g),), 0.1))
     assert torch.allclose(g.colors(torch.tensor([5.0, -3.0, 1.0])), torch.tensor([200, 30, 90]) / 255.0, atol=1e-6)
+
+
+def brute_knn(points: np.ndarray, k: int = 3) -> np.ndarray:
+    """Every pair in float64: the RMS distance of each point to its k nearest others."""
+    d2 = ((points[:, None, :] - points[None, :, :]) ** 2).sum(-1)
+    np.fill_diagonal(d2, np.inf)
+    return np.sqrt(np.sort(d2, axis=1)[:, :k].mean(1))
+
+
+def test_knn_distance_is_every_pairs_on_dense_flat_thin_clustered_and_duplicated_clouds():
+    rng = np.random.default_rng(3)
+    near = rng.normal(size=(1500, 3)) * 0.01
+    clouds = {
+        "uniform": rng.random((2000, 3)),
+        "plane": np.c_[rng.random((2000, 2)), np.zeros(2000)],
+        "line": np.c_[rng.random(1500), np.zeros((1500, 2))],
+        # dense near the camera, a sparse far background and a few far outliers: a pointmap's cloud, where a
+        # grid sized for the dense part leaves the far points short of neighbours for several coarser grids
+        "pointmap-like": np.r_[near, rng.normal(size=(300, 3)) * 2.0, rng.normal(size=(5, 3)) * 500.0],
+        "duplicates": np.repeat(rng.random((300, 3)), 4, axis=0),      # each point and 3 copies
+    }
+    for name, points in clouds.items():
+        got = knn_mean_distance(torch.from_numpy(points)).numpy()
+        np.testing.assert_allclose(got, brute_knn(points), rtol=1e-9, atol=1e-12, err_msg=name)
+    assert np.all(knn_mean_distance(torch.from_numpy(clouds["duplicates"])).numpy() == 0.0)
+    with pytest.raises(ValueError, match="more than 3 points"):
+        knn_mean_distance(torch.zeros(3, 3))
 
 
 def test_sh_degree_one_is_view_dependent_and_degree_zero_is_not():

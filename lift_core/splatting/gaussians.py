@@ -81,17 +81,123 @@ def sh_to_rgb(sh: torch.Tensor, dirs: torch.Tensor, degree: int) -> torch.Tensor
     return torch.clamp(out + 0.5, min=0.0)
 
 
-def knn_mean_distance(points: torch.Tensor, k: int = 3, chunk: int = 256) -> torch.Tensor:
-    """Root mean squared distance [M] of each point to its k nearest other points (exact, chunked)."""
+def knn_mean_distance(points: torch.Tensor, k: int = 3) -> torch.Tensor:
+    """Root mean squared distance [M] of each point of `points` [M, 3] to its k nearest other points (exact, in
+    float64; a duplicate of a point counts, at distance 0). With numba: a uniform grid whose cells hold about
+    `GRID_FILL` points where a typical point lies, each point's cells searched ring by ring until no point outside
+    can be nearer than its k-th; the points still short after `GRID_RINGS` rings (a pointmap cloud's sparse far
+    background) search again on a grid 8 times coarser, until one grid covers them all. Without numba: every pair,
+    in chunks (quadratic, float32)."""
     M = len(points)
     if M <= k:
         raise ValueError(f"need more than {k} points to initialise Gaussians, got {M}")
+    if _grid_knn is None:
+        return _brute_knn(points, k)
+    p = points.detach().to(torch.float64).numpy()
+    lo, hi = np.quantile(p, [0.01, 0.99], axis=0)
+    side = float((hi - lo).max()) or float(np.ptp(p, axis=0).max()) or 1.0
+    cell = float(np.cbrt(np.prod(np.maximum(hi - lo, side / 1e3)) * GRID_FILL / M))
+    for _ in range(4):             # a pointmap's cloud is dense near the cameras: size the cells by where points are
+        coords, dims, keys = _grid_cells(p, cell)
+        _, cell_of_point, count = np.unique(keys, return_inverse=True, return_counts=True)
+        typical = float(np.median(count[cell_of_point]))
+        if GRID_FILL / 2 <= typical <= GRID_FILL * 2:
+            break
+        cell *= float(np.clip((GRID_FILL / typical) ** 0.5, 0.1, 10.0))    # surfaces: the count goes as cell^2
+    out = np.empty(M)
+    todo = np.arange(M)
+    while len(todo):           # the points still short of k within GRID_RINGS rings go to a grid 8 times coarser
+        coords, dims, keys = _grid_cells(p, cell)
+        order = np.argsort(keys, kind="stable")
+        rings = GRID_RINGS if dims.max() > 2 * GRID_RINGS else int(dims.max())      # the last grid: every cell
+        found, done = _grid_knn(p, todo, coords, keys[order], order, dims, cell, k, rings)
+        out[todo[done]] = found[done]
+        todo, cell = todo[~done], cell * 8.0
+    return torch.from_numpy(out).to(points.dtype)
+
+
+GRID_RINGS = 6       # rings of cells a point searches before it moves to the next, coarser grid
+GRID_FILL = 8.0      # points in the cell of a typical point
+
+
+def _grid_cells(p: np.ndarray, cell: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(integer cell coordinates [M, 3], cells along each axis [3], one key per point [M]) of points p [M, 3] on a
+    grid of `cell`-sized cubes (coarser where the keys would overflow int64)."""
+    lo = p.min(0)
+    while True:
+        coords = np.floor((p - lo) / cell).astype(np.int64)
+        dims = coords.max(0) + 1
+        if np.prod(dims.astype(np.float64)) < 2.0**62:
+            return coords, dims, (coords[:, 0] * dims[1] + coords[:, 1]) * dims[2] + coords[:, 2]
+        cell *= 2.0
+
+
+def _brute_knn(points: torch.Tensor, k: int, chunk: int = 256) -> torch.Tensor:
+    M = len(points)
     out = torch.empty(M, dtype=points.dtype)
     for start in range(0, M, chunk):
         d2 = torch.cdist(points[start:start + chunk], points).pow(2)
         d2[torch.arange(len(d2)), torch.arange(start, start + len(d2))] = float("inf")
         out[start:start + chunk] = d2.topk(k, largest=False).values.mean(-1).sqrt()
     return out
+
+
+try:
+    from numba import njit, prange
+except ImportError:
+    _grid_knn = None
+else:
+    @njit(inline="always")
+    def _distance2(p, i, j):
+        return (p[i, 0] - p[j, 0]) ** 2 + (p[i, 1] - p[j, 1]) ** 2 + (p[i, 2] - p[j, 2]) ** 2
+
+    @njit(inline="always")
+    def _keep_smallest(best, d):
+        """Put squared distance d into `best` (ascending) if it is below its largest."""
+        m = len(best) - 1
+        if d < best[m]:
+            while m > 0 and best[m - 1] > d:
+                best[m] = best[m - 1]
+                m -= 1
+            best[m] = d
+
+    @njit(parallel=True, cache=True)
+    def _grid_knn(p, queries, coords, sorted_keys, order, dims, cell, k, rings):
+        """(RMS distance of each point of `queries` to its k nearest, whether it was found within `rings` rings)."""
+        M = len(p)
+        out = np.empty(len(queries))
+        done = np.zeros(len(queries), np.bool_)
+        for q in prange(len(queries)):
+            i = queries[q]
+            best = np.full(k, np.inf)               # the k smallest squared distances, ascending
+            for r in range(rings + 1):
+                for dx in range(-r, r + 1):
+                    cx = coords[i, 0] + dx
+                    if cx < 0 or cx >= dims[0]:
+                        continue
+                    for dy in range(-r, r + 1):
+                        cy = coords[i, 1] + dy
+                        if cy < 0 or cy >= dims[1]:
+                            continue
+                        for dz in range(-r, r + 1):
+                            if max(abs(dx), abs(dy), abs(dz)) != r:
+                                continue                    # an inner ring, already searched
+                            cz = coords[i, 2] + dz
+                            if cz < 0 or cz >= dims[2]:
+                                continue
+                            key = (cx * dims[1] + cy) * dims[2] + cz
+                            s = np.searchsorted(sorted_keys, key)
+                            while s < M and sorted_keys[s] == key:
+                                j = order[s]
+                                s += 1
+                                if j != i:
+                                    _keep_smallest(best, _distance2(p, i, j))
+                # every point not yet seen lies r + 1 rings out: at least r cells from point i
+                if best[k - 1] <= (r * cell) ** 2 or r >= max(dims[0], dims[1], dims[2]):
+                    out[q] = np.sqrt(best.mean())
+                    done[q] = True
+                    break
+        return out, done
 
 
 def from_points(points: np.ndarray, colours: np.ndarray, initial_opacity: float = 0.1) -> Gaussians:
