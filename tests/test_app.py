@@ -122,7 +122,10 @@ def test_the_viewer_opens_on_the_input_view(tiny_lift, tmp_path):
 
     seen, expected = picture(moved, start), picture(original, pulled_back)
     assert expected.std() > 0.05                               # a picture, not a blank
-    assert np.abs(seen - expected).max() < 2e-3
+    # The same picture up to float32 rounding of the moved Gaussians; the few pixels beyond it are where a
+    # Gaussian's alpha lies on the 1/255 cut and one render keeps it while the other skips it.
+    difference = np.abs(seen - expected)
+    assert np.quantile(difference, 0.999) < 1e-5 and difference.max() < 1 / 255
 
 
 # --- the page in a browser ---------------------------------------------------------------------------------------

@@ -129,9 +129,13 @@ def test_sigterm_stops_the_scenes_running_on_the_cluster_within_seconds(cluster,
     assert list((ws / "stops").glob("*.stop"))
     # Dask cannot stop a running task's thread, and its scheduler forgets a cancelled task: the proof that the lifts
     # stopped is that the workers stopped computing. A training loop would take about a core each: 2 s of CPU in 2 s.
-    before = client.run(time.process_time)
-    time.sleep(2)
-    busy = {w: t - before[w] for w, t in client.run(time.process_time).items()}
+    # A worker may still be finishing the step it stopped after; a loop that did not stop is busy in every window.
+    for _ in range(3):
+        before = client.run(time.process_time)
+        time.sleep(2)
+        busy = {w: t - before[w] for w, t in client.run(time.process_time).items()}
+        if all(seconds < 0.5 for seconds in busy.values()):
+            break
     assert all(seconds < 0.5 for seconds in busy.values()), busy
     assert not list((ws / "results").glob("gaussians-*")) and not list((ws / "results").glob("scene-*"))
     assert not any(client.processing().values())
