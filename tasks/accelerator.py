@@ -88,7 +88,6 @@ def cpu_threads(threads: int | None = None) -> Iterator[int]:
         _SCENE_THREADS.reset(token)
 
 
-
 def _lock(device: str) -> threading.Lock:
     with _LOCKS_GUARD:
         return _LOCKS.setdefault(device, threading.Lock())
