@@ -261,22 +261,17 @@ def test_a_failed_stage_keeps_the_earlier_stages_for_the_next_run(first, photo, 
     assert states["calibration"] == "Cached" and states["training"] == "Completed"
 
 
-def _cli(*args, env=None):
-    return subprocess.Popen([sys.executable, "-m", "flows.cli", *map(str, args)], cwd=REPO, env=env,
-                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, start_new_session=True)
-
-
-@pytest.mark.parametrize("signum", [signal.SIGTERM, signal.SIGINT], ids=["SIGTERM", "SIGINT"])
-def test_a_signal_during_training_stops_the_run_within_seconds_and_the_rerun_resumes(tmp_path, photo, child_env,
-                                                                                      own_server_env, signum, capsys):
-    """SIGTERM (how a Prefect worker, Docker or Kubernetes stops a run) and SIGINT (Ctrl-C) sent mid-training, stderr
-    to a file: progress lines for every stage that ran, the exit within 15 s with 128 + the signal's number, nothing
-    marked complete that was not, and a re-run that serves every earlier stage from the cache, resumes training from
-    the checkpoint the stop wrote and shows the progress of the stages it runs (training, video). The run stopped by
-    SIGTERM has a temporary Prefect server of its own, gone 10 s after its exit (tests/test_processes.py: every way of
-    ending)."""
+def test_sigterm_during_training_stops_the_run_within_seconds_and_the_rerun_resumes(tmp_path, photo, own_server_env,
+                                                                                    capsys):
+    """SIGTERM (how a Prefect worker, Docker or Kubernetes stops a run) sent mid-training, stderr to a file: progress
+    lines for every stage that ran, the exit within 15 s with 143, nothing marked complete that was not, and a re-run
+    that serves every earlier stage from the cache, resumes training from the checkpoint the stop wrote and shows the
+    progress of the stages it runs (training, video). The run has a temporary Prefect server of its own, gone 10 s
+    after its exit (tests/test_processes.py: every way of ending). SIGINT (Ctrl-C) takes the same handler: its own part
+    (the stop request, the message, exit code 130) is tests/test_progress.py's."""
     ws, out = tmp_path / "ws", tmp_path / "run"
-    env, home = own_server_env() if signum == signal.SIGTERM else (child_env, None)
+    env, home = own_server_env()
+    signum = signal.SIGTERM
     training = ["training.vanilla_iterations=40", "training.distortion_iterations=0", "training.checkpoint_every=1000"]
     errors = tmp_path / "stderr.txt"
     with open(errors, "w") as stderr:
@@ -298,8 +293,7 @@ def test_a_signal_during_training_stops_the_run_within_seconds_and_the_rerun_res
         assert any(line.startswith(f"{stage}: ") and "/s" in line for line in lines), (stage, lines)
     assert any(f"{signal.Signals(signum).name} received" in line for line in lines)
     assert not (out / "report.json").exists() and list((ws / "checkpoints").glob("*.pt"))
-    if home is not None:
-        assert_none_left(home)
+    assert_none_left(home)
 
     capsys.readouterr()
     state = run_lift(photo, ws, out, *training)
@@ -314,18 +308,26 @@ def test_a_signal_during_training_stops_the_run_within_seconds_and_the_rerun_res
     assert report["counts"]["iterations"] == 40
 
 
-def test_two_images_lifted_at_once_into_one_workspace_both_complete(tmp_path, photo, child_env):
+def test_two_images_lifted_at_once_into_one_workspace_both_complete(tmp_path, photo):
+    """Two lifts of two images at once in two threads of this process (two processes writing one workspace at once
+    are tests/test_dask.py's two workers, and the work-pool scene runs of tests/test_deployment.py)."""
+    import threading
+
     second = tmp_path / "mirrored.png"
     cv2.imwrite(str(second), cv2.flip(cv2.imread(str(photo)), 1))
     ws = tmp_path / "ws"
-    one_core_each = {**child_env, "OMP_NUM_THREADS": "1"}       # two processes on two cores: no oversubscription
-    quick = ["--set", "training.vanilla_iterations=10", "--set", "training.distortion_iterations=0"]
-    procs = [_cli("lift", image, "--config", "tiny", "--workspace", ws, "--out", tmp_path / name, "--json", *quick,
-                  env=one_core_each)
-             for image, name in ((photo, "a"), (second, "b"))]
-    results = [p.communicate(timeout=600) for p in procs]
-    for p, (stdout, stderr) in zip(procs, results):
-        assert p.returncode == 0, stderr[-3000:]
+    states = {}
+
+    def one(image, name):
+        states[name] = run_lift(image, ws, tmp_path / name, "training.vanilla_iterations=10",
+                                "training.distortion_iterations=0")
+
+    threads = [threading.Thread(target=one, args=pair) for pair in ((photo, "a"), (second, "b"))]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join()
+    assert all(state.is_completed() for state in states.values()), {n: s.message for n, s in states.items()}
     reports = [json.loads((tmp_path / name / "report.json").read_text()) for name in ("a", "b")]
     assert reports[0]["image"]["digest"] != reports[1]["image"]["digest"]
     for name, report in zip(("a", "b"), reports):

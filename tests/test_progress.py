@@ -4,6 +4,7 @@ Cancelled state while one that finished keeps its result."""
 
 from __future__ import annotations
 
+import json
 import signal
 import time
 
@@ -35,7 +36,11 @@ def test_a_resumed_stage_counts_only_its_own_work_in_the_rate(capsys, monkeypatc
 
 @pytest.mark.parametrize("signum", [signal.SIGTERM, signal.SIGINT], ids=["SIGTERM", "SIGINT"])
 def test_the_first_signal_asks_for_a_stop_and_the_next_progress_call_raises(signum, capfd):
-    """The handler writes its line with os.write (file descriptor 2), taking no lock the interrupted thread may hold."""
+    """The handler writes its line with os.write (file descriptor 2), taking no lock the interrupted thread may hold;
+    the command then exits with 128 + the signal's number and says it stopped (flows/cli/common.py). A whole lift
+    stopped by SIGTERM is tests/test_lift_flow.py's."""
+    from flows.cli.common import stopped
+
     before = {s: signal.getsignal(s) for s in (signal.SIGTERM, signal.SIGINT)}
     with stop_on_signals():
         bar = ProgressBar("depth", unit="view")
@@ -45,6 +50,10 @@ def test_the_first_signal_asks_for_a_stop_and_the_next_progress_call_raises(sign
         with pytest.raises(StopRequested, match="run the same command again to resume"):
             bar(2, 3)
     assert f"{signal.Signals(signum).name} received" in capfd.readouterr().err
+    assert stopped("lift", "stopped on request", as_json=True) == 128 + signum
+    out, err = capfd.readouterr()
+    assert json.loads(out.strip().splitlines()[-1]) == {"status": "stopped", "error": "stopped on request"}
+    assert "lift3d lift: stopped on request" in err
     assert {s: signal.getsignal(s) for s in before} == before          # the handlers that were there, back
     with stop_on_signals():                 # a new run in the same process starts without the old request
         check_stop()

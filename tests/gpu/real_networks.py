@@ -1,7 +1,7 @@
-"""The paper's networks and training on a GPU, one step a call, one JSON line a step (tests/gpu/device_checks.sh runs
-every step under its own time limit):
+"""The paper's networks and training on a GPU, one JSON line a step, the steps in the order given
+(tests/gpu/device_checks.sh runs each step in a call of its own, under its own time limit):
 
-  python tests/gpu/real_networks.py STEP [--device cuda] [--tiny]
+  python tests/gpu/real_networks.py STEP [STEP ...] [--device cuda] [--tiny]
 
 STEP is one of:
 - `motionctrl`: one clip of the official plan (the right orbit, 16 frames) at 1024 x 576 with the `paper` preset's
@@ -319,7 +319,7 @@ STEPS = {"motionctrl": step_motionctrl, "mast3r": step_pairwise, "dust3r": step_
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    parser.add_argument("step", choices=sorted(STEPS))
+    parser.add_argument("steps", nargs="+", choices=sorted(STEPS), metavar="STEP")
     parser.add_argument("--device", default="cuda")
     parser.add_argument("--tiny", action="store_true", help="tiny networks and inputs, for a CPU")
     parser.add_argument("--seconds", type=float, default=90.0, help="training: time budget")
@@ -327,15 +327,18 @@ def main() -> None:
     if args.device.startswith("cuda"):
         if not torch.cuda.is_available():
             raise SystemExit("no CUDA device: run with --device cpu --tiny on a machine without one")
-        torch.cuda.reset_peak_memory_stats()
-    start = time.perf_counter()
-    try:
-        row = {"step": args.step, "status": "ok", **STEPS[args.step](args)}
-    except Exception as exc:        # one line per step, whatever went wrong: the next step still runs
-        row = {"step": args.step, "status": "failed", "error": f"{type(exc).__name__}: {str(exc)[:500]}"}
-    row["wall_seconds"] = round(time.perf_counter() - start, 1)
-    print(json.dumps(row, default=lambda x: None if isinstance(x, float) and not math.isfinite(x) else str(x)),
-          flush=True)
+    for step in args.steps:
+        if args.device.startswith("cuda"):
+            torch.cuda.reset_peak_memory_stats()
+        args.step = step                # the step functions read which step they run (mast3r or dust3r)
+        start = time.perf_counter()
+        try:
+            row = {"step": step, "status": "ok", **STEPS[step](args)}
+        except Exception as exc:        # one line per step, whatever went wrong: the next step still runs
+            row = {"step": step, "status": "failed", "error": f"{type(exc).__name__}: {str(exc)[:500]}"}
+        row["wall_seconds"] = round(time.perf_counter() - start, 1)
+        print(json.dumps(row, default=lambda x: None if isinstance(x, float) and not math.isfinite(x) else str(x)),
+              flush=True)
 
 
 if __name__ == "__main__":
