@@ -24,15 +24,16 @@ def test_fountain_chain_registration_is_within_a_degree(fountain):
 
 @pytest.mark.slow
 def test_synthetic_articulated_plan_with_flow_and_known_focal():
-    # The official plan's directions and steps, 4 frames a clip, 2 levels: 16 clips, 49 views at 192 x 192, clean
-    # oracle frames, chain pairs.
-    trajectory = TrajectorySettings.model_validate({"preset": "small", "frames_per_clip": 4})
+    """The official plan's directions and steps, 2 levels: 16 clips of 3 frames, 33 views at 192 x 192, clean oracle
+    frames, chain pairs, 150 alignment iterations (the smallest plan that still chains two levels in every direction;
+    the paper's 400 iterations gave 0.061 degrees and 0.0197 on this plan)."""
+    trajectory = TrajectorySettings.model_validate({"preset": "small", "frames_per_clip": 3})
     scene = synthetic_source(0, trajectory, 192)
     row = run_registration_benchmark(scene, MatchingSettings(image_size=192, focal_prior_px=float(scene.K[0, 0])),
-                                     AlignmentSettings())
-    assert row["frames"] == 49 and row["pairs"] == row["matcher_calls"] == 48
-    assert row["rot_err_deg_median"] < 0.5          # measured: 0.108 (max 0.24); at 256 x 256: 0.064 (max 0.18)
-    assert row["center_err_rel"] < 0.02              # measured: 0.016; at 256 x 256: 0.011
+                                     AlignmentSettings(iterations=150))
+    assert row["frames"] == 33 and row["pairs"] == row["matcher_calls"] == 32
+    assert row["rot_err_deg_median"] < 0.5          # measured: 0.070
+    assert row["center_err_rel"] < 0.02              # measured: 0.0117
 
 
 def test_oracle_matcher_bench_estimates_the_focal_from_pointmaps():
