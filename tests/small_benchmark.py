@@ -12,8 +12,10 @@ from lift_core.config import RenderSettings, SceneSettings, TrajectorySettings
 from lift_core.evaluation.datasets import write_scene_folder
 
 CONFIG = "tiny"
-SETTINGS = ["evaluation.refine_iterations=5", "evaluation.gt_views=2", "input.width=64", "input.height=48",
-            "training.vanilla_iterations=10", "training.distortion_iterations=5", "alignment.iterations=15"]
+# Every stage runs, each at the fewest steps that still exercise it (runs, not quality: a scene is about 15 pipeline
+# stages whose fixed Prefect costs dominate).
+SETTINGS = ["evaluation.refine_iterations=3", "evaluation.gt_views=2", "input.width=64", "input.height=48",
+            "training.vanilla_iterations=6", "training.distortion_iterations=3", "alignment.iterations=5"]
 SCORES = ("psnr", "ssim", "lpips", "l1", "psnr_before", "ssim_before", "lpips_before", "scale")
 SAME = ("input_view", "gt_views", "gaussians", "resolution")
 

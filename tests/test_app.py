@@ -292,8 +292,8 @@ def test_a_photo_lifts_on_the_page_and_again_from_the_cache(page, served, photo)
 
 
 @pytest.mark.slow
-def test_what_is_not_a_photo_and_a_lift_that_fails_show_their_errors_and_the_app_serves_on(page, served, photo,
-                                                                                           tmp_path):
+def test_errors_show_and_the_app_serves_on_a_second_request_waits_its_turn_and_stop_ends_a_lift(page, served,
+                                                                                               photo, tmp_path):
     page.fresh()
     notes = tmp_path / "notes.txt"
     notes.write_text("a shopping list")
@@ -319,13 +319,8 @@ def test_what_is_not_a_photo_and_a_lift_that_fails_show_their_errors_and_the_app
     page.wait_for("document.querySelector('.toast-body') && document.querySelector('.toast-body').innerText"
                   ".includes('the lift failed: MatchingError')", 30)
 
-    page.upload(photo)                                              # and a good photo still lifts
-    page.lift(done, timeout=120)
-    assert "gaussians.ply" in page.downloads()
-
-
-@pytest.mark.slow
-def test_a_second_request_waits_its_turn_and_stop_ends_a_running_lift(page, served, photo, tmp_path):
+    # The app serves on: the next lift runs (a photo the workspace has not lifted), a second visitor's request waits
+    # its turn behind it, Stop ends it, and the queue then serves the waiting request.
     page.fresh()
     mirrored = tmp_path / "mirrored.png"                            # a photo the workspace has not lifted
     cv2.imwrite(str(mirrored), cv2.imread(str(photo))[:, ::-1])

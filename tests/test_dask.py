@@ -1,6 +1,7 @@
 """`lift3d evaluate --dask ADDRESS` on a real `distributed.LocalCluster` (two worker processes of one thread each on
-127.0.0.1): the scenes run on both workers with the scores of the run in one process, and a worker killed by pid in
-the middle of a scene leaves a benchmark whose re-run computes only that scene's unfinished stages."""
+127.0.0.1): two scenes run on both workers with the scores of the run in one process, and a worker killed by pid in
+the middle of a third scene leaves a benchmark whose re-run computes only that scene's unfinished stages, to the
+scores of a run that was never killed."""
 
 from __future__ import annotations
 
@@ -63,20 +64,20 @@ def test_scenes_run_on_the_cluster_and_a_killed_worker_leaves_only_its_unfinishe
     root, local_rows, _ = small_benchmark
     data, ws, out = tmp_path / "data", tmp_path / "ws", tmp_path / "out"
     data.mkdir()
-    for folder in root.iterdir():
-        os.symlink(folder, data / folder.name)
+    for name in ("scene0", "scene1"):
+        os.symlink(root / name, data / name)
 
     code, rows, summary = finish(evaluate(data, ws, out, child_env, address))
-    assert code == 0 and summary["scenes"] == 3 and summary["failed"] == 0
+    assert code == 0 and summary["scenes"] == 2 and summary["failed"] == 0
     workers = set(client.scheduler_info()["workers"])
     assert {r["worker"] for r in rows} == workers and len(workers) == 2      # both workers took scenes
     assert {r["threads"] for r in rows} == {max(1, machine_cores() // 2)}     # two one-thread workers on one host
-    assert_same_scores(rows, local_rows)
+    assert_same_scores(rows, [r for r in local_rows if r["scene"] in ("scene0", "scene1")])
     table = pq.read_table(out / "results.parquet").to_pylist()
     assert {r["scene"]: r["worker"] for r in table} == {r["scene"]: r["worker"] for r in rows}
 
-    # A fourth scene; its worker is killed by pid once the scene has finished matching (mid-scene).
-    write_scene(data, 3)
+    # The third scene; its worker is killed by pid once the scene has finished matching (mid-scene).
+    os.symlink(root / "scene2", data / "scene2")
     before = records(ws)
     proc = evaluate(data, ws, out, child_env, address)
     wait_for(lambda: any(n.startswith("pointmaps-") for n in records(ws) - before), 300, proc,
@@ -88,15 +89,16 @@ def test_scenes_run_on_the_cluster_and_a_killed_worker_leaves_only_its_unfinishe
     code, rows, summary = finish(proc)
     assert code == 1 and summary["failed"] == 1
     killed = next(r for r in rows if r["status"] == "failed")
-    assert killed["scene"] == "scene3" and "KilledWorker" in killed["error"]
-    assert all(r["state"] == "Cached" for r in rows if r["scene"] != "scene3")
-    assert not (out / "scenes" / "scene3" / "lift3d" / "row.json").exists()
+    assert killed["scene"] == "scene2" and "KilledWorker" in killed["error"]
+    assert all(r["state"] == "Cached" for r in rows if r["scene"] != "scene2")
+    assert not (out / "scenes" / "scene2" / "lift3d" / "row.json").exists()
 
     finished = records(ws)            # what the killed worker had committed
     code, rows, summary = finish(evaluate(data, ws, out, child_env, address))
-    assert code == 0 and summary["failed"] == 0 and summary["scenes"] == 4
-    assert [r["state"] for r in sorted(rows, key=lambda r: r["scene"])] == ["Cached"] * 3 + ["Completed"]
-    report = json.loads((out / "scenes" / "scene3" / "lift3d" / "lift" / "report.json").read_text())
+    assert code == 0 and summary["failed"] == 0 and summary["scenes"] == 3
+    assert [r["state"] for r in sorted(rows, key=lambda r: r["scene"])] == ["Cached"] * 2 + ["Completed"]
+    assert_same_scores(rows, local_rows)          # the resumed scene scores as a run that was never killed
+    report = json.loads((out / "scenes" / "scene2" / "lift3d" / "lift" / "report.json").read_text())
     states = {row["stage"]: row["state"] for row in report["stages"]}
     expected = {STAGE_OF_KEY[name]: "Cached" if key in finished else "Completed"
                 for name, key in report["keys"].items()}
