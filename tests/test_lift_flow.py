@@ -24,7 +24,7 @@ from plyfile import PlyData
 from flows.lift import LiftOptions, lift
 from lift_core import pipeline
 from tasks.workspace import Workspace
-from tests.processes import assert_none_left, wait_for
+from tests.processes import wait_for
 
 pytestmark = pytest.mark.slow
 REPO = Path(__file__).resolve().parent.parent
@@ -261,16 +261,15 @@ def test_a_failed_stage_keeps_the_earlier_stages_for_the_next_run(first, photo, 
     assert states["calibration"] == "Cached" and states["training"] == "Completed"
 
 
-def test_sigterm_during_training_stops_the_run_within_seconds_and_the_rerun_resumes(tmp_path, photo, own_server_env,
+def test_sigterm_during_training_stops_the_run_within_seconds_and_the_rerun_resumes(tmp_path, photo, child_env,
                                                                                     capsys):
     """SIGTERM (how a Prefect worker, Docker or Kubernetes stops a run) sent mid-training, stderr to a file: progress
     lines for every stage that ran, the exit within 15 s with 143, nothing marked complete that was not, and a re-run
     that serves every earlier stage from the cache, resumes training from the checkpoint the stop wrote and shows the
-    progress of the stages it runs (training, video). The run has a temporary Prefect server of its own, gone 10 s
-    after its exit (tests/test_processes.py: every way of ending). SIGINT (Ctrl-C) takes the same handler: its own part
-    (the stop request, the message, exit code 130) is tests/test_progress.py's."""
+    progress of the stages it runs (training, video). A command's own temporary Prefect server, gone after a SIGTERM,
+    is tests/test_benchmark.py's (`lift3d evaluate`; tests/test_processes.py: every way of ending). SIGINT (Ctrl-C)
+    takes the same handler: its own part (the stop request, the message, exit code 130) is tests/test_progress.py's."""
     ws, out = tmp_path / "ws", tmp_path / "run"
-    env, home = own_server_env()
     signum = signal.SIGTERM
     training = ["training.vanilla_iterations=40", "training.distortion_iterations=0", "training.checkpoint_every=1000"]
     errors = tmp_path / "stderr.txt"
@@ -278,7 +277,7 @@ def test_sigterm_during_training_stops_the_run_within_seconds_and_the_rerun_resu
         proc = subprocess.Popen([sys.executable, "-m", "flows.cli", "lift", str(photo), "--config", "tiny",
                                  "--workspace", str(ws), "--out", str(out), "--json",
                                  *[a for o in training for a in ("--set", o)]],
-                                cwd=REPO, env=env, stdout=subprocess.PIPE, stderr=stderr, text=True,
+                                cwd=REPO, env=child_env, stdout=subprocess.PIPE, stderr=stderr, text=True,
                                 start_new_session=True)
         wait_for(lambda: "training: " in errors.read_text(), 240, proc, "a training progress line")
         sent = time.monotonic()
@@ -293,7 +292,6 @@ def test_sigterm_during_training_stops_the_run_within_seconds_and_the_rerun_resu
         assert any(line.startswith(f"{stage}: ") and "/s" in line for line in lines), (stage, lines)
     assert any(f"{signal.Signals(signum).name} received" in line for line in lines)
     assert not (out / "report.json").exists() and list((ws / "checkpoints").glob("*.pt"))
-    assert_none_left(home)
 
     capsys.readouterr()
     state = run_lift(photo, ws, out, *training)
