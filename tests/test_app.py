@@ -85,6 +85,7 @@ def test_a_webm_video_holds_the_frames_in_vp9(tmp_path):
         write_video(tmp_path / "loop.avi", frames, 8)
 
 
+@pytest.mark.slow
 def test_the_viewer_opens_on_the_input_view(tiny_lift, tmp_path):
     """Gradio's splat viewer starts orbiting the origin at VIEWER_ORBIT with a focal length of VIEWER_FOCAL pixels
     (both read here off Gradio's own bundle of gsplat.js); from there the moved Gaussians look as the run's do from

@@ -11,6 +11,8 @@ import sys
 import textwrap
 from pathlib import Path
 
+import pytest
+
 from tests.processes import assert_none_left, processes_of
 
 REPO = Path(__file__).resolve().parent.parent
@@ -35,6 +37,7 @@ DRIVER = textwrap.dedent("""
 ENDINGS = {"finished": 0, "failed": 1, "SIGTERM": -signal.SIGTERM, "SIGINT": -signal.SIGINT, "SIGKILL": -signal.SIGKILL}
 
 
+@pytest.mark.slow
 def test_the_temporary_server_ends_with_its_command_however_it_ends(own_server_env):
     """Five commands at once, each with its own server, each ending another way: returning, raising, killed by
     SIGTERM's default action, interrupted by SIGINT, killed by SIGKILL."""
