@@ -132,22 +132,32 @@ def test_kernels_launched_from_two_threads_at_once_give_what_they_give_one_after
 TWO_THREADS = """
 import threading
 import numpy as np
+import torch
 from lift_core.splatting import native
+from lift_core.splatting.gaussians import knn_mean_distance
 from tests.test_cpu_budget import render_and_grad
 expected = render_and_grad(1)
+cloud = torch.rand(3000, 3, generator=torch.Generator().manual_seed(0), dtype=torch.float64)
+scales = knn_mean_distance(cloud).numpy()
 errors = []
 def run():
     for _ in range(20):
         if not all(np.array_equal(a, b) for a, b in zip(render_and_grad(1), expected)):
             errors.append("differs")
-threads = [threading.Thread(target=run) for _ in range(2)]
+def initialise():      # a scene starting its training (the point initialisation's kNN kernel) beside one rendering
+    for _ in range(20):
+        if not np.array_equal(knn_mean_distance(cloud).numpy(), scales):
+            errors.append("knn differs")
+threads = [threading.Thread(target=body) for body in (run, run, initialise)]
 [t.start() for t in threads]
 [t.join() for t in threads]
 print(native.threading_layer(), len(errors))
 """
 
 
-def test_under_numbas_workqueue_layer_two_threads_take_turns_instead_of_aborting_the_process():
+def test_under_numbas_workqueue_layer_threads_take_turns_instead_of_aborting_the_process():
+    """Two threads rendering and one initialising points (the kNN kernel) at once: without the launch rule on every
+    parallel kernel, numba's workqueue layer aborts the process."""
     env = {**os.environ, "NUMBA_THREADING_LAYER": "workqueue", "PYTHONPATH": str(ROOT)}
     done = subprocess.run([sys.executable, "-c", TWO_THREADS], env=env, cwd=ROOT, capture_output=True, text=True,
                           timeout=300)

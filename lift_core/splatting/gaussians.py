@@ -14,6 +14,7 @@ import numpy as np
 import torch
 
 from lift_core.cameras import quat_wxyz_to_rotmat, rotmat_to_quat_wxyz
+from lift_core.splatting import native
 
 SH_C0 = 0.28209479177387814
 SH_C1 = 0.4886025119029199
@@ -110,7 +111,8 @@ def knn_mean_distance(points: torch.Tensor, k: int = 3) -> torch.Tensor:
         coords, dims, keys = _grid_cells(p, cell)
         order = np.argsort(keys, kind="stable")
         rings = GRID_RINGS if dims.max() > 2 * GRID_RINGS else int(dims.max())      # the last grid: every cell
-        found, done = _grid_knn(p, todo, coords, keys[order], order, dims, cell, k, rings)
+        with native.launching():          # numba's launch rule, as for the rasterizer's kernels
+            found, done = _grid_knn(p, todo, coords, keys[order], order, dims, cell, k, rings)
         out[todo[done]] = found[done]
         todo, cell = todo[~done], cell * 8.0
     return torch.from_numpy(out).to(points.dtype)

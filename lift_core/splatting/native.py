@@ -22,7 +22,7 @@ A kernel runs on as many threads as the launching thread's numba setting allows 
 scene of a benchmark runs on its own share of the cores). Kernels from several threads run at once on numba's
 thread-safe threading layers (TBB, or OpenMP, which numba's wheels use where the system has libgomp); on its
 `workqueue` layer, the one left where neither loads, two launches at once abort the process, so there they take
-turns (`_LAUNCH`).
+turns (`_LAUNCH`, held by `launching`).
 Without numba, `available()` is False and `training.rasterizer: auto` uses the torch backend.
 """
 
@@ -53,9 +53,10 @@ def available() -> bool:
     return njit is not None
 
 
-def _launching() -> AbstractContextManager:
-    """What a kernel launch holds: nothing on a thread-safe threading layer, `_LAUNCH` on workqueue and before
-    numba's first parallel launch in the process (which chooses the layer)."""
+def launching() -> AbstractContextManager:
+    """What every launch of a parallel compiled kernel in lift_core holds (this module's and the point
+    initialisation's kNN, `gaussians.knn_mean_distance`): nothing on a thread-safe threading layer, `_LAUNCH` on
+    workqueue and before numba's first parallel launch in the process (which chooses the layer)."""
     global _THREADSAFE
     if _THREADSAFE is None:
         try:
@@ -437,7 +438,7 @@ def bin_tiles(proj, vis, x0, x1, y0, y1, tiles_x: int, tiles_y: int, tile: int, 
     near to far, without the tiles of its range where a Gaussian's alpha stays below 1/255."""
     order = torch.argsort(proj.depths.detach()[vis], stable=True).numpy()
     arrays = [t.contiguous().numpy() for t in (vis, x0, x1, y0, y1)]
-    with _launching():
+    with launching():
         gauss, offsets, counts = _fill(arrays[0], order, *arrays[1:], tiles_x, tiles_x * tiles_y, _np(proj.means2d),
                                        _np(proj.conics), _np(proj.opacities), tile, width, height)
     return torch.from_numpy(gauss), torch.from_numpy(offsets), torch.from_numpy(counts)
@@ -460,7 +461,7 @@ class _Composite(torch.autograd.Function):
         depth = np.zeros((height, width))
         final_t = np.ones((height, width))
         last = np.zeros((height, width), np.int64)
-        with _launching():
+        with launching():
             _forward(*arrays, gauss, offsets, counts, width, height, tile, tiles_x, rgb, acc, depth, final_t, last)
         ctx.saved = (arrays, gauss, offsets, counts, width, height, tile, tiles_x, final_t, last)
         dtype = means2d.dtype
@@ -472,7 +473,7 @@ class _Composite(torch.autograd.Function):
         entries = np.empty((len(gauss), 10))   # per list entry: means2d (2), conics (3), opacity, colour (3), depth
         gradients = _np(g_rgb), _np(g_acc), _np(g_depth)
         total = np.zeros((len(arrays[0]), 10))
-        with _launching():
+        with launching():
             _backward(*arrays, gauss, offsets, counts, width, height, tile, tiles_x, final_t, last, *gradients, entries)
             _sum_entries(gauss, entries, total)
         total = torch.from_numpy(total).to(g_rgb.dtype)
@@ -499,7 +500,7 @@ class _Project(torch.autograd.Function):
         camera = (vm[:3, :3].copy(), vm[:3, 3].copy(), k[0, 0], k[1, 1], k[0, 2], k[1, 2], width, height)
         n = len(arrays[0])
         means2d, conics, depths, radii = np.zeros((n, 2)), np.zeros((n, 3)), np.zeros(n), np.zeros(n, np.int64)
-        with _launching():
+        with launching():
             _project_forward(*arrays, *camera, means2d, conics, depths, radii)
         ctx.saved = (arrays, camera)
         ctx.mark_non_differentiable(radii_t := torch.from_numpy(radii))
@@ -514,7 +515,7 @@ class _Project(torch.autograd.Function):
         want_view = bool(ctx.needs_input_grad[3])
         d_view = np.zeros(((n + CHUNK - 1) // CHUNK if want_view else 0, 3, 4))
         gradients = _np(g_means2d), _np(g_conics), _np(g_depths)
-        with _launching():
+        with launching():
             _project_backward(*arrays, *camera, *gradients, d_means, d_quats, d_scales, want_view, d_view)
         dtype = g_means2d.dtype
         view = None
