@@ -3,11 +3,10 @@ drag or click the mouse, take a screenshot. What the viewer tests look through.
 
 The browser tests also need the web viewers of tests/web/package.json (`npm ci --prefix tests/web`). Without
 Chromium or those packages they skip, except where `LIFT3D_REQUIRE_BROWSER=1` (the README's test command), which
-makes a missing one a failure. One Chromium process serves the whole test run; each page is a tab of its own."""
+makes a missing one a failure."""
 
 from __future__ import annotations
 
-import atexit
 import base64
 import itertools
 import json
@@ -23,12 +22,10 @@ import cv2
 import numpy as np
 import pytest
 
-# WebGL without a GPU: ANGLE on SwiftShader, Chromium's software renderer; a tab not in front keeps its timers and
-# drawing (two pages of one test are open at once).
+# WebGL without a GPU: ANGLE on SwiftShader, Chromium's software renderer.
 FLAGS = ["--headless=new", "--no-sandbox", "--use-angle=swiftshader", "--enable-unsafe-swiftshader",
          "--ignore-gpu-blocklist", "--hide-scrollbars", "--mute-audio", "--no-first-run", "--disable-extensions",
-         "--disable-background-timer-throttling", "--disable-renderer-backgrounding",
-         "--disable-backgrounding-occluded-windows", "--remote-debugging-port=0", "--remote-allow-origins=*"]
+         "--remote-debugging-port=0", "--remote-allow-origins=*"]
 
 
 WEB = Path(__file__).resolve().parent / "web"          # package.json of the web viewers; node_modules once installed
@@ -57,15 +54,13 @@ def require_web_package(name: str) -> None:
             "npm ci --prefix tests/web")
 
 
-class Chromium:
-    """One headless Chromium process, started on first use and shared by every page of the test run (`tab`);
-    `atexit` ends it."""
+class Browser:
+    def __init__(self, width: int = 800, height: int = 600):
+        from websockets.sync.client import connect
 
-    _running: Chromium | None = None
-
-    def __init__(self):
         self.profile = tempfile.mkdtemp(prefix="lift3d-chromium-")
-        self.process = subprocess.Popen([chromium(), *FLAGS, f"--user-data-dir={self.profile}", "about:blank"],
+        self.process = subprocess.Popen([chromium(), *FLAGS, f"--user-data-dir={self.profile}",
+                                         f"--window-size={width},{height}", "about:blank"],
                                         stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
         port_file = Path(self.profile) / "DevToolsActivePort"
         deadline = time.monotonic() + 60
@@ -73,51 +68,14 @@ class Chromium:
             if time.monotonic() > deadline or self.process.poll() is not None:
                 raise RuntimeError("chromium did not start its DevTools endpoint")
             time.sleep(0.1)
-        self.endpoint = f"http://127.0.0.1:{port_file.read_text().splitlines()[0]}"
-
-    @classmethod
-    def shared(cls) -> Chromium:
-        if cls._running is None or cls._running.process.poll() is not None:
-            cls._running = cls()
-            atexit.register(cls._running.close)
-        return cls._running
-
-    def tab(self) -> dict:
-        """A new tab's DevTools target ({"id", "webSocketDebuggerUrl", ...})."""
-        request = urllib.request.Request(f"{self.endpoint}/json/new?about:blank", method="PUT")
-        with urllib.request.urlopen(request, timeout=10) as response:
-            return json.loads(response.read())
-
-    def close_tab(self, target: str) -> None:
-        with urllib.request.urlopen(f"{self.endpoint}/json/close/{target}", timeout=10):
-            pass
-
-    def close(self) -> None:
-        self.process.terminate()
-        try:
-            self.process.wait(timeout=10)
-        except subprocess.TimeoutExpired:
-            self.process.kill()
-            self.process.wait()
-        shutil.rmtree(self.profile, ignore_errors=True)
-
-
-class Browser:
-    """A tab of the shared Chromium (`Chromium.shared()`) with a viewport of `width` x `height` CSS pixels."""
-
-    def __init__(self, width: int = 800, height: int = 600):
-        from websockets.sync.client import connect
-
-        self.chromium = Chromium.shared()
-        self.target = self.chromium.tab()
-        self.socket = connect(self.target["webSocketDebuggerUrl"], max_size=None, open_timeout=20)
+        port = port_file.read_text().splitlines()[0]
+        with urllib.request.urlopen(f"http://127.0.0.1:{port}/json/list", timeout=10) as response:
+            page = next(t for t in json.loads(response.read()) if t["type"] == "page")
+        self.socket = connect(page["webSocketDebuggerUrl"], max_size=None, open_timeout=20)
         self.ids = itertools.count(1)
         self.events: list[dict] = []
         self.call("Page.enable")
         self.call("Runtime.enable")
-        self.call("Emulation.setDeviceMetricsOverride", width=width, height=height, deviceScaleFactor=1,
-                  mobile=False)
-        self.call("Emulation.setFocusEmulationEnabled", enabled=True)
 
     def call(self, method: str, **params) -> dict:
         ident = next(self.ids)
@@ -172,4 +130,10 @@ class Browser:
         try:
             self.socket.close()
         finally:
-            self.chromium.close_tab(self.target["id"])
+            self.process.terminate()
+            try:
+                self.process.wait(timeout=10)
+            except subprocess.TimeoutExpired:
+                self.process.kill()
+                self.process.wait()
+            shutil.rmtree(self.profile, ignore_errors=True)
