@@ -1,6 +1,5 @@
 """The `lift` flow on the bundled photo with the `tiny` config: outputs, caching by content (task states asserted),
-recomputation of lost data, failures that keep earlier stages, SIGTERM and SIGINT during training, two images at
-once."""
+recomputation of lost data, failures that keep earlier stages, SIGTERM during training, two images at once."""
 
 from __future__ import annotations
 
