@@ -23,10 +23,10 @@ pytestmark = pytest.mark.slow
 REPO = Path(__file__).resolve().parent.parent
 
 
-def evaluate(root, ws, out, env, *extra):
+def evaluate(root, ws, out, env, *extra, stderr=subprocess.PIPE):
     return subprocess.Popen([sys.executable, "-m", "flows.cli", "evaluate", "--dataset", "synthetic", "--root",
                              str(root), "--workspace", str(ws), "--out", str(out), "--json", *cli_settings(), *extra],
-                            cwd=REPO, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                            cwd=REPO, env=env, stdout=subprocess.PIPE, stderr=stderr, text=True,
                             start_new_session=True)
 
 
@@ -57,10 +57,7 @@ def test_sigterm_mid_scene_stops_the_benchmark_and_the_rerun_runs_only_the_unfin
     env, home = own_server_env()
     errors = tmp_path / "stderr.txt"
     with open(errors, "w") as stderr:
-        proc = subprocess.Popen([sys.executable, "-m", "flows.cli", "evaluate", "--dataset", "synthetic", "--root",
-                                 str(dataset), "--workspace", str(ws), "--out", str(out), "--json", *cli_settings()],
-                                cwd=REPO, env=env, stdout=subprocess.PIPE, stderr=stderr, text=True,
-                                start_new_session=True)
+        proc = evaluate(dataset, ws, out, env, stderr=stderr)
         # Stop once the first scene's row is recorded and the second scene's lift has committed its first stage
         # (stages inside a scene are durable as they finish, not only when the scene does).
         wait_for(lambda: len(list((ws / "results").glob("scene-*"))) == 1

@@ -1,4 +1,4 @@
-"""The deployments end to end on a real Prefect server (the test session's, SQLite, 127.0.0.1) with two process workers
+"""The deployments end to end on a real Prefect server (the test run's, SQLite, 127.0.0.1) with two process workers
 on one work pool: registered from prefect.yaml by `prefect deploy`, run by `prefect deployment run --watch`; the
 `benchmark` deployment fans its scenes out as `evaluate-scene` runs that both workers take; workers stopped by pid."""
 
@@ -49,7 +49,7 @@ def api(url: str, method: str = "GET", body: dict | None = None):
 
 def test_deployments_register_and_the_benchmark_fans_scenes_out_to_both_workers(tmp_path, photo, small_benchmark,
                                                                                   child_env):
-    """On the session's Prefect server (PREFECT_API_URL, as a deployment user runs): `prefect deploy --all` registers
+    """On the test run's Prefect server (PREFECT_API_URL, as a deployment user runs): `prefect deploy --all` registers
     the three deployments of prefect.yaml; the lift deployment's run is accepted with a lift's parameters and refused
     without its image (its flow is the one every lift test runs; a run on a worker is the scene runs' below); the
     benchmark deployment's run on a worker fans its three scenes out as `evaluate-scene` runs that both workers take,
@@ -72,8 +72,7 @@ def test_deployments_register_and_the_benchmark_fans_scenes_out_to_both_workers(
 
     try:
         pool = yaml.safe_load((REPO / "prefect.yaml").read_text())["deployments"][0]["work_pool"]["name"]
-        if api(f"{api_url}/work_pools/{pool}") == 404:
-            cli("work-pool", "create", pool, "--type", "process")
+        cli("work-pool", "create", pool, "--type", "process")
         cli("--no-prompt", "deploy", "--all")
         lift_deployment = api(f"{api_url}/deployments/name/lift/lift")
         assert (lift_deployment["entrypoint"], lift_deployment["work_pool_name"]) == ("flows/lift.py:lift", pool)
@@ -84,6 +83,7 @@ def test_deployments_register_and_the_benchmark_fans_scenes_out_to_both_workers(
         assert accepted["parameters"]["image"] == str(photo)
         assert api(runs, "POST", {"parameters": {"options": options}}) == 409          # no image: refused
         api(f"{api_url}/flow_runs/{accepted['id']}", "DELETE")          # before a worker could take it
+        assert api(f"{api_url}/flow_runs/{accepted['id']}") == 404
 
         # Two workers of two runs each: the benchmark's own run takes one slot, so its three scene runs cannot all
         # go to one worker.

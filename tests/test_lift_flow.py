@@ -35,6 +35,21 @@ def run_lift(image, ws, out, *overrides, config="tiny"):
     return state
 
 
+def lifts_at_once(lifts: dict[str, tuple]) -> dict:
+    """{name: the final state of run_lift(*arguments)} for `lifts` {name: arguments}, each lift in a thread of its
+    own, all at once."""
+    import threading
+
+    states = {}
+    threads = [threading.Thread(target=lambda n, a: states.__setitem__(n, run_lift(*a)), args=item)
+               for item in lifts.items()]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join()
+    return states
+
+
 def stage_states(report: dict) -> dict[str, str]:
     return {row["stage"]: row["state"] for row in report["stages"]}
 
@@ -223,20 +238,9 @@ def test_damaged_depth_and_gaussians_recompute_from_calibration_on(first, photo,
 def test_one_image_lifted_twice_at_once_into_one_workspace_gives_a_lone_runs_arrays(first, photo, tmp_path):
     """Two lifts of the same image at once write the same stage keys: each publishes whole, the second keeps the
     first's group, and both runs end with the Gaussians of the lone run (the `first` fixture)."""
-    import threading
-
     from lift_core.splatting.gaussians import load_ply
 
-    states = {}
-
-    def one(name):
-        states[name] = run_lift(photo, tmp_path / "ws", tmp_path / name)
-
-    threads = [threading.Thread(target=one, args=(name,)) for name in ("a", "b")]
-    for t in threads:
-        t.start()
-    for t in threads:
-        t.join()
+    states = lifts_at_once({name: (photo, tmp_path / "ws", tmp_path / name) for name in ("a", "b")})
     assert all(state.is_completed() for state in states.values()), {n: s.message for n, s in states.items()}
     lone = load_ply(first["out"] / "gaussians.ply")
     for name in ("a", "b"):
@@ -308,22 +312,12 @@ def test_sigterm_during_training_stops_the_run_within_seconds_and_the_rerun_resu
 def test_two_images_lifted_at_once_into_one_workspace_both_complete(tmp_path, photo):
     """Two lifts of two images at once in two threads of this process (two processes writing one workspace at once
     are tests/test_dask.py's two workers, and the work-pool scene runs of tests/test_deployment.py)."""
-    import threading
-
     second = tmp_path / "mirrored.png"
     cv2.imwrite(str(second), cv2.flip(cv2.imread(str(photo)), 1))
     ws = tmp_path / "ws"
-    states = {}
-
-    def one(image, name):
-        states[name] = run_lift(image, ws, tmp_path / name, "training.vanilla_iterations=10",
-                                "training.distortion_iterations=0")
-
-    threads = [threading.Thread(target=one, args=pair) for pair in ((photo, "a"), (second, "b"))]
-    for t in threads:
-        t.start()
-    for t in threads:
-        t.join()
+    quick = ("training.vanilla_iterations=10", "training.distortion_iterations=0")
+    states = lifts_at_once({name: (image, ws, tmp_path / name, *quick) for image, name in ((photo, "a"),
+                                                                                            (second, "b"))})
     assert all(state.is_completed() for state in states.values()), {n: s.message for n, s in states.items()}
     reports = [json.loads((tmp_path / name / "report.json").read_text()) for name in ("a", "b")]
     assert reports[0]["image"]["digest"] != reports[1]["image"]["digest"]
