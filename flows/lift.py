@@ -19,6 +19,7 @@ from prefect.artifacts import create_progress_artifact, update_progress_artifact
 from prefect.task_runners import ThreadPoolTaskRunner
 from pydantic import BaseModel, Field
 
+from lift_core import pipeline
 from lift_core.config import LiftConfig, load_config, with_overrides
 from lift_core.images import read_input_image
 from lift_core.trajectory import Plan, plan_trajectory
@@ -121,7 +122,8 @@ def generate_clips(log: StageLog, ws: Workspace, image: StageRef, plan: Plan, co
     done: dict[str, StageRef] = {}
     progress = ProgressBar("clips", unit="clip")
     for level in plan.levels_of_clips():
-        calls = [(ws, image, done[c.parent] if c.parent else image, c.id, plan, config) for c in level]
+        calls = [(ws, image, done[c.parent] if c.parent else image, c.id, plan, config,
+                  pipeline.stage_devices(config, "clip")) for c in level]
         for clip, ref in zip(level, log.run_parallel("clip", generate_clip, calls)):
             done[clip.id] = ref
         progress(len(done), len(plan.clips))
@@ -149,13 +151,15 @@ def _lift_on_threads(image: str, options: LiftOptions, threads: int) -> dict:
     plan = plan_trajectory(config.trajectory)
     log = StageLog(ws, total=len(plan.clips) + 8)
 
-    inp = log.run("input", ingest_image, ws, str(Path(image).resolve()), digest, config.input)
+    inp = log.run("input", ingest_image, ws, str(Path(image).resolve()), digest, config)
     clips = generate_clips(log, ws, inp, plan, config)
-    mono = log.run("depth", estimate_depth, ws, inp, clips, plan, config)
-    matches = log.run("matching", match_views, ws, inp, clips, plan, config)
+    mono = log.run("depth", estimate_depth, ws, inp, clips, plan, config, pipeline.stage_devices(config, "depth"))
+    matches = log.run("matching", match_views, ws, inp, clips, plan, config,
+                      pipeline.stage_devices(config, "matching"))
     registration = log.run("alignment", align, ws, inp, matches, clips, plan, config)
     calibrated = log.run("calibration", calibrate_depth, ws, inp, mono, registration, config)
-    gaussians = log.run("training", train, ws, inp, clips, registration, calibrated, plan, config)
+    gaussians = log.run("training", train, ws, inp, clips, registration, calibrated, plan, config,
+                        pipeline.stage_devices(config, "training"))
     video = log.run("video", render_video, ws, inp, gaussians, registration, plan, config)
     files = log.run("export", export, ws, inp, clips, registration, calibrated, gaussians, video, plan, config,
                     str(out))

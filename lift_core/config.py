@@ -1,12 +1,16 @@
 """Pydantic settings for every stage, YAML loading with errors that name file, key and allowed values, and digests.
 
-Every settings model is frozen and forbids unknown keys; its defaults are documented beside each field. A stage's
-settings digest (`settings_digest`) is what cache keys are built from, so it is stable across runs and machines.
+Every settings model is frozen and forbids unknown keys; its defaults are documented beside each field. Cache keys
+take the settings each stage reads by their dotted paths (`setting_leaves`, `value_at`; tasks/workspace.py), a file
+setting by its content and a placement setting not at all (`setting_kind`); `settings_digest` is a whole config's
+digest, the `config_digest` of a benchmark's rows.
 """
 
 from __future__ import annotations
 
+import functools
 import hashlib
+import typing
 import json
 from pathlib import Path
 from typing import Any, Literal
@@ -16,6 +20,14 @@ from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_valida
 
 # The pair graphs lift_core.matching.pairs builds, named as DUSt3R names its scene graphs.
 PAIR_GRAPH_PATTERN = r"^(chain|star|complete|window-[1-9][0-9]*)$"
+
+
+# How a setting enters the cache keys of the stages that read it (tasks/workspace.py, StageCache): one that names a
+# file or folder by the digest of its content, not by its path; a placement setting (where a stage runs: a device, the
+# CPU rasterizer) not at all: it is how a run ran, recorded in its report and rows (docs/architecture.md, "Cache
+# keys").
+NAMES_PATH = {"lift3d": "path"}
+PLACEMENT = {"lift3d": "placement"}
 
 
 class ConfigError(ValueError):
@@ -48,7 +60,7 @@ class OutputSettings(Settings):
     video_sweep: float = Field(default=0.8, gt=0, le=1.0, description="how far towards each direction's last view "
                                "the video's loop reaches (1 = the clips' ends)")
     depth_previews: int = Field(default=6, ge=0, le=1000, description="views whose depth is written as a PNG preview")
-    video_path: str | None = Field(default=None, description="a camera-path JSON (the trajectory file format, its "
+    video_path: str | None = Field(json_schema_extra=NAMES_PATH, default=None, description="a camera-path JSON (the trajectory file format, its "
                                    "clips' frames in file order, or a nerfstudio camera-path export) the video follows "
                                    "instead of the loop, poses relative to the input view in the plan's units")
 
@@ -86,7 +98,7 @@ class TrajectorySettings(Settings):
 
     directions: tuple[DirectionSettings, ...] = Field(default=(), max_length=4, description="the directions of "
                                                       "the planned clips (at least one unless `file` is set)")
-    file: str | None = Field(default=None, description="a camera-path JSON of your own clips (docs/conventions.md, "
+    file: str | None = Field(json_schema_extra=NAMES_PATH, default=None, description="a camera-path JSON of your own clips (docs/conventions.md, "
                              "'Camera paths'; `lift3d plan --json --poses` writes one) or a nerfstudio camera-path "
                              "export; replaces the planned directions")
     frames_per_clip: int = Field(default=16, ge=2, le=128, description="frames per clip, frame 0 being its anchor "
@@ -178,9 +190,9 @@ class MotionCtrlSettings(Settings):
     TencentARC/MotionCtrl, branch svd); the `paper` preset takes the published LiftImage3D run's values
     (docs/paper-settings.md)."""
 
-    base_dir: str | None = Field(default=None, description="local diffusers folder of stable-video-diffusion-img2vid")
-    checkpoint: str | None = Field(default=None, description="motionctrl_svd.ckpt (sgm layout)")
-    unet_dir: str | None = Field(default=None, description="or: a diffusers-format MotionCtrl UNet folder")
+    base_dir: str | None = Field(json_schema_extra=NAMES_PATH, default=None, description="local diffusers folder of stable-video-diffusion-img2vid")
+    checkpoint: str | None = Field(json_schema_extra=NAMES_PATH, default=None, description="motionctrl_svd.ckpt (sgm layout)")
+    unet_dir: str | None = Field(json_schema_extra=NAMES_PATH, default=None, description="or: a diffusers-format MotionCtrl UNet folder")
     allow_pickle: bool = Field(default=False, description="allow a pickled checkpoint (trusted files only)")
     width: int | None = Field(default=None, ge=64, le=4096, multiple_of=64, description="width MotionCtrl generates "
                               "at; null: the anchor's width rounded down to a multiple of 64, as MotionCtrl does. The "
@@ -204,7 +216,7 @@ class MotionCtrlSettings(Settings):
                                                          "autocast and the VAE in float32, float32 elsewhere; "
                                                          "float16: half-precision weights (half the memory; the base "
                                                          "folder's `fp16` variant files when it has them)")
-    device: str = Field(default="cuda")
+    device: str = Field(json_schema_extra=PLACEMENT, default="cuda")
 
 
 class ViewCrafterSettings(Settings):
@@ -212,16 +224,16 @@ class ViewCrafterSettings(Settings):
     point-cloud renders along the camera path instead of poses. Defaults are ViewCrafter's own inference settings
     (configs/infer_config.py; docs/generation.md)."""
 
-    code_dir: str | None = Field(default=None, description="a clone of github.com/Drexubery/ViewCrafter (its `lvdm` "
+    code_dir: str | None = Field(json_schema_extra=NAMES_PATH, default=None, description="a clone of github.com/Drexubery/ViewCrafter (its `lvdm` "
                                  "and `utils` packages and `configs/`; no package ships them), with its "
                                  "requirements installed")
-    checkpoint: str | None = Field(default=None, description="the release's model.ckpt (Lightning layout; it holds "
+    checkpoint: str | None = Field(json_schema_extra=NAMES_PATH, default=None, description="the release's model.ckpt (Lightning layout; it holds "
                                    "the OpenCLIP encoders too, so nothing else is loaded)")
     model: Literal["ViewCrafter_25", "ViewCrafter_16", "ViewCrafter_25_512"] = Field(
         default="ViewCrafter_25", description="which release the checkpoint is: ViewCrafter_25 (576 x 1024, 25 "
         "frames), ViewCrafter_16 (576 x 1024, 16 frames), ViewCrafter_25_512 (320 x 512, 25 frames); picks the "
         "config, the frames a clip must have and the render size")
-    config: str | None = Field(default=None, description="the model's yaml; null: the code folder's "
+    config: str | None = Field(json_schema_extra=NAMES_PATH, default=None, description="the model's yaml; null: the code folder's "
                                "configs/inference_pvd_1024.yaml or inference_pvd_512.yaml, by `model`")
     allow_pickle: bool = Field(default=False, description="allow a checkpoint holding pickled objects beyond tensors "
                                "(Lightning checkpoints may; trusted files only)")
@@ -235,7 +247,7 @@ class ViewCrafterSettings(Settings):
     prompt: str = Field(default="Rotating view of a scene", description="the text prompt (fixed by ViewCrafter)")
     perframe_ae: bool = Field(default=True, description="encode and decode one frame at a time (ViewCrafter's "
                               "setting for the 576 x 1024 model: less GPU memory)")
-    device: str = Field(default="cuda", description="a CUDA device: lvdm's DDIM sampler keeps its schedule on the "
+    device: str = Field(json_schema_extra=PLACEMENT, default="cuda", description="a CUDA device: lvdm's DDIM sampler keeps its schedule on the "
                         "current CUDA device")
 
 
@@ -250,7 +262,7 @@ class GenerationSettings(Settings):
     )
     motionctrl: MotionCtrlSettings = Field(default_factory=MotionCtrlSettings)
     viewcrafter: ViewCrafterSettings = Field(default_factory=ViewCrafterSettings)
-    frames_dir: str | None = Field(default=None, description="frames: folder holding one sub-folder or video per clip")
+    frames_dir: str | None = Field(json_schema_extra=NAMES_PATH, default=None, description="frames: folder holding one sub-folder or video per clip")
     fov_x_deg: float = Field(default=60.0, gt=5, lt=170, description="horizontal field of view assumed for the input "
                              "image when its focal length is unknown")
     warp_median_depth: float = Field(default=1.0, gt=0, description="warp, viewcrafter: the anchor's relative depth map "
@@ -289,7 +301,7 @@ class MatchingSettings(Settings):
                                    "(confidence 0), in the matcher's space: mast3r's, dust3r's and vggt's is the "
                                    "log of their raw confidence 1 + exp(x), and null means log(3), upstream's "
                                    "min_conf_thr = 3; flow and oracle give [0, 1], and null means 0")
-    checkpoint: str | None = Field(default=None, description="mast3r, dust3r: the released .pth or a model folder; "
+    checkpoint: str | None = Field(json_schema_extra=NAMES_PATH, default=None, description="mast3r, dust3r: the released .pth or a model folder; "
                                    "vggt: VGGT-1B's model.pt, a .safetensors file or a Hugging Face model folder")
     vggt_chunk: int = Field(default=100, ge=2, le=1000, description="vggt: frames per forward pass (VGGT-1B needs "
                             "about 21 GB of GPU memory for 100 frames and 41 GB for 200)")
@@ -297,7 +309,7 @@ class MatchingSettings(Settings):
                               "before it; the chunks are aligned on them (Procrustes with scale)")
     allow_pickle: bool = Field(default=False, description="mast3r, dust3r: allow a checkpoint holding pickled objects "
                                "beyond its model arguments (only for trusted files)")
-    device: str = Field(default="cpu", description="torch device of learned matchers")
+    device: str = Field(json_schema_extra=PLACEMENT, default="cpu", description="torch device of learned matchers")
 
     @model_validator(mode="after")
     def _overlap_below_chunk(self) -> "MatchingSettings":
@@ -326,7 +338,7 @@ class DepthSettings(Settings):
         default="prior", description="prior: weight-free weak geometric guess; onnx: an exported Depth Anything V2 "
         ".onnx; transformers: a local Depth Anything V2 model folder; oracle: ground truth (tests)"
     )
-    checkpoint: str | None = Field(default=None, description="onnx: an .onnx graph exported with dynamic height and "
+    checkpoint: str | None = Field(json_schema_extra=NAMES_PATH, default=None, description="onnx: an .onnx graph exported with dynamic height and "
                                    "width; transformers: a model folder or upstream's depth_anything_v2_vit*.pth")
     input_size: int = Field(default=518, ge=14, le=4096, description="short side fed to the model, at least this and "
                             "rounded to a multiple of 14 (Depth Anything V2: 518)")
@@ -335,7 +347,7 @@ class DepthSettings(Settings):
                                            "Hypersim, indoor; 80: Virtual KITTI, outdoor), calibrated as depth; null: "
                                            "a relative model predicting disparity (the paper's). A transformers "
                                            "folder's config says which it is")
-    device: str = Field(default="cpu")
+    device: str = Field(json_schema_extra=PLACEMENT, default="cpu")
     calibration: Literal["paper", "published"] = Field(
         default="paper", description="paper: median scale/shift in disparity space; published: disparity fitted "
         "linearly to depth as the published code does (wrong for wide depth ranges)"
@@ -416,10 +428,10 @@ class TrainingSettings(Settings):
                                "and scored in the log (0 = train on all views)")
     checkpoint_every: int = Field(default=500, ge=1)
     seed: int = Field(default=0, ge=0)
-    device: Literal["auto", "cpu", "cuda"] = Field(
+    device: Literal["auto", "cpu", "cuda"] = Field(json_schema_extra=PLACEMENT, 
         default="auto", description="where training runs: cpu (a CPU tile rasterizer, `rasterizer`) or cuda (gsplat, the "
         "`cuda` extra); auto: cuda when torch sees a GPU and gsplat imports, else cpu")
-    rasterizer: Literal["auto", "native", "torch"] = Field(
+    rasterizer: Literal["auto", "native", "torch"] = Field(json_schema_extra=PLACEMENT, 
         default="auto", description="the CPU rasterizer: native (compiled projection, binning and compositing, needs numba), torch (pure "
         "torch); auto: native when numba imports, else torch. On CUDA gsplat is used")
     use_distortion_field: bool = Field(default=True, description="ablation: False trains vanilla 3DGS throughout")
@@ -596,3 +608,39 @@ def settings_digest(settings: BaseModel) -> str:
         separators=(",", ":"),
     )
     return hashlib.sha256(payload.encode()).hexdigest()[:16]
+
+
+def _settings_model(annotation: Any) -> type[Settings] | None:
+    """The settings model a field holds: its annotation, or the element type of a tuple of settings."""
+    if isinstance(annotation, type) and issubclass(annotation, Settings):
+        return annotation
+    args = typing.get_args(annotation)
+    return args[0] if args and isinstance(args[0], type) and issubclass(args[0], Settings) else None
+
+
+@functools.cache
+def setting_leaves(model: type[Settings] = LiftConfig, prefix: str = "") -> dict[str, Any]:
+    """Every setting of `model` by its dotted path (`training.densification.every`), with its pydantic field: a
+    section's fields, not the section; a tuple of settings (trajectory.directions) is one setting."""
+    leaves = {}
+    for name, field in model.model_fields.items():
+        sub = field.annotation if isinstance(field.annotation, type) else None
+        if sub is not None and issubclass(sub, Settings):
+            leaves.update(setting_leaves(sub, f"{prefix}{name}."))
+        else:
+            leaves[f"{prefix}{name}"] = field
+    return leaves
+
+
+def setting_kind(path: str) -> str | None:
+    """"path" for a setting that names a file or folder, "placement" for one that says where a stage runs, None for
+    any other (NAMES_PATH, PLACEMENT)."""
+    extra = setting_leaves()[path].json_schema_extra
+    return extra.get("lift3d") if isinstance(extra, dict) else None
+
+
+def value_at(data: dict, path: str) -> Any:
+    """The value at dotted `path` of a config's `model_dump(mode="json")`."""
+    for part in path.split("."):
+        data = data[part]
+    return data

@@ -26,8 +26,8 @@ from lift_core.evaluation import methods, protocol
 from lift_core.evaluation.datasets import read_scene
 from tasks.accelerator import rasterizer_ready
 from tasks.progress import ProgressBar
-from tasks.stages import PERSIST, read_gaussians
-from tasks.workspace import StageCache, StageRef, Workspace
+from tasks.stages import INPUT_SIZE, PERSIST, read_gaussians
+from tasks.workspace import ALL_SETTINGS, StageCache, StageRef, Workspace
 
 
 def views_group(scene_digest: str, key: str) -> str:
@@ -56,13 +56,16 @@ def _row_written(inputs: dict, key: str, stage: str) -> bool:
     return (folder / "row.json").is_file()
 
 
+# What the protocol's scoring reads (protocol.evaluate_views).
+PROTOCOL = ("evaluation.lpips_nets", "evaluation.refine_iterations", "evaluation.refine_lr_rotation",
+            "evaluation.refine_lr_translation", "evaluation.refine_patience", "evaluation.scale_source",
+            "training.background", *INPUT_SIZE)
 PREPARE = StageCache(stage="eval-views", version="1", ready=_views_ready,
                      output=lambda p, key, stage: views_group(p["scene_digest"], key),
-                     parts=lambda p: [p["kind"], p["scene_digest"], p["config"].input.width, p["config"].input.height,
-                                      p["config"].evaluation.input_view, p["config"].evaluation.gt_views])
+                     reads=("evaluation.view_rule", "evaluation.input_view", "evaluation.gt_views", *INPUT_SIZE),
+                     unkeyed=("folder",))                   # its content: `scene_digest`
 SCORE = StageCache(stage="eval-score", version="1", ready=_always_ready, output=None,
-                   parts=lambda p: [p["views"].key, p["gaussians"].key, p["config"].evaluation,
-                                    p["config"].training.background, p["config"].input, p["config"].generation.fov_x_deg])
+                   reads=(*PROTOCOL, "generation.fov_x_deg"))
 
 
 @task(name="prepare-views", cache_policy=PREPARE, **PERSIST)
@@ -157,9 +160,8 @@ def _method_inputs(chosen: list[protocol.EvalView], source: dict, config: LiftCo
     return g, camera, torch.tensor(background, dtype=torch.float32)
 
 
-SCORE_METHOD = StageCache(stage="eval-score-method", version="1", ready=_always_ready, output=None,
-                          parts=lambda p: [p["views"].key, p["source"].get("baseline"), p["source"].get("digest"),
-                                           p["config"].evaluation, p["config"].training.background, p["config"].input])
+SCORE_METHOD = StageCache(stage="eval-score-method", version="1", ready=_always_ready, output=None, reads=PROTOCOL,
+                          keyed_as={"source": lambda s: [s.get("baseline"), s.get("digest")]})   # not its paths
 
 
 @task(name="score-method", cache_policy=SCORE_METHOD, **PERSIST)
@@ -188,5 +190,5 @@ def write_method_comparison(ws: Workspace, views: StageRef, source: dict, scores
     write_png(path, picture)
 
 
-SCENE = StageCache(stage="scene", version="2", ready=_row_written, output=None,
-                   parts=lambda p: [p["kind"], p["scene_digest"], p["config"], p["method"]])
+SCENE = StageCache(stage="scene", version="2", ready=_row_written, output=None, reads=ALL_SETTINGS,
+                   unkeyed=("folder", "options", "scene_deployment"))   # the scene by its digest, the method by `method`

@@ -16,13 +16,12 @@ from lift_core.export import write_run_folder
 from lift_core.trajectory import Plan
 from tasks.accelerator import rasterizer_ready
 from tasks.progress import ProgressBar
-from tasks.stages import PERSIST, file_part, read_array, read_gaussians, read_registration, read_views, trajectory_parts
+from tasks.stages import INPUT_SIZE, PERSIST, read_array, read_gaussians, read_registration, read_views
 from tasks.workspace import StageCache, StageRef, Workspace
 
 RENDER = StageCache(stage="video", version="1",
-                    parts=lambda p: [p["gaussians"].key, p["registration"].key, p["config"].output,
-                                     file_part(p["config"].output.video_path), *trajectory_parts(p["config"]),
-                                     p["config"].training.background])
+                    reads=("output.video_frames", "output.video_fps", "output.video_sweep", "output.video_path",
+                           "training.background", *INPUT_SIZE))
 
 
 @task(name="render-video", cache_policy=RENDER, **PERSIST)
@@ -53,8 +52,7 @@ def export_ready(inputs: dict, key: str, stage: str) -> bool:
 
 
 EXPORT = StageCache(stage="export", version="2", ready=export_ready, output=None,
-                    parts=lambda p: [p["gaussians"].key, p["registration"].key, p["calibrated"].key, p["video"].key,
-                                     [c.key for c in p["clips"]], p["config"].output, str(Path(p["out"]).resolve())])
+                    reads=("output.depth_previews", "output.video_fps"))
 
 
 @task(name="export", cache_policy=EXPORT, **PERSIST)

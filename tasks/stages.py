@@ -3,7 +3,8 @@ graph, align, calibrate, train. Each reads all its inputs from the Zarr store by
 below), calls one plain function of lift_core with arrays and settings, writes its output group (marked complete last)
 and returns a `StageRef`. The flow plans the trajectory once and hands the plan to the tasks that need it.
 
-Cache keys (`StageCache`): bump a stage's version when its algorithm changes what it writes.
+Cache keys (`StageCache`, tasks/workspace.py): each stage declares the settings it reads; bump its version when its
+algorithm changes what it writes.
 """
 
 from __future__ import annotations
@@ -16,16 +17,15 @@ from prefect import get_run_logger, task
 
 from lift_core import pipeline
 from lift_core.alignment import Registration, register, register_chunks
-from lift_core.config import InputSettings, LiftConfig
-from lift_core.generation.frames import VIDEO_SUFFIXES
-from lift_core.images import ImageError, content_digest, fit_to_size, read_input_image
+from lift_core.config import LiftConfig
+from lift_core.images import ImageError, fit_to_size, read_input_image
 from lift_core.matching.base import PairPointmaps, ViewChunk
 from lift_core.splatting.gaussians import PARAMS, Gaussians
 from lift_core.store import Store
 from lift_core.trajectory import Plan
 from tasks.accelerator import cpu_threads, holding, rasterizer_ready
 from tasks.progress import ProgressBar, check_stop
-from tasks.workspace import StageCache, StageRef, Workspace, digest
+from tasks.workspace import StageCache, StageRef, Workspace
 
 # Every stage task persists its reference as JSON in the workspace's result storage (bound by `in_workspace`).
 PERSIST = {"persist_result": True, "result_serializer": "json"}
@@ -36,36 +36,32 @@ def in_workspace(stage_task, ws: Workspace):
     return stage_task.with_options(result_storage=ws.results)
 
 
-def _frames_source_digest(config: LiftConfig, clip_id: str) -> str:
-    """Content digest of the user's files for one clip (frames backend: its folder or video), so edited frames re-run
-    what depends on them."""
-    if not config.generation.frames_dir:
-        return "no frames_dir"
-    root = Path(config.generation.frames_dir)
-    folder = root / clip_id
-    files = sorted(p for p in folder.iterdir() if p.is_file()) if folder.is_dir() else []
-    files += [root / f"{clip_id}{suffix}" for suffix in VIDEO_SUFFIXES if (root / f"{clip_id}{suffix}").is_file()]
-    return digest([[p.name, content_digest(p.read_bytes())] for p in files])
+INPUT_SIZE = ("input.width", "input.height")
+INPUT_K = (*INPUT_SIZE, "generation.fov_x_deg")          # pipeline.input_K
 
 
-def file_part(path: str | None) -> str | None:
-    """Content digest of a file a setting names (a camera path), so editing the file re-runs what depends on it."""
-    return content_digest(Path(path).expanduser().read_bytes()) if path else None
+def depth_model_reads(c: dict) -> list[str]:
+    """The settings a monocular depth model is built from (`make_depth_estimator`), of a config's dump `c`."""
+    learned = c["depth"]["backend"] in ("onnx", "transformers")
+    return ["depth.backend", *(["depth.checkpoint", "depth.input_size", "depth.metric_max_depth"] if learned else [])]
 
 
-def trajectory_parts(config: LiftConfig) -> list:
-    return [config.trajectory, file_part(config.trajectory.file)]
+def generation_reads(c: dict) -> list[str]:
+    """The settings the configured generator reads (`pipeline.generate_clip`)."""
+    own = {"warp": ["generation.warp_median_depth", *depth_model_reads(c)],
+           "viewcrafter": ["generation.viewcrafter", "generation.warp_median_depth", *depth_model_reads(c)],
+           "motionctrl": ["generation.motionctrl"], "frames": ["generation.frames_dir"],
+           "oracle": ["scene", "render", "distortion"]}[c["generation"]["backend"]]
+    return ["generation.backend", "generation.seed", *INPUT_K, *own]
 
 
-def _generation_parts(config: LiftConfig, clip_id: str) -> list:
-    parts = [config.generation, config.input]
-    if config.generation.backend == "warp":
-        parts.append(config.depth)
-    if config.generation.backend == "oracle":
-        parts += [config.scene, config.render, config.distortion]
-    if config.generation.backend == "frames":
-        parts.append(_frames_source_digest(config, clip_id))
-    return parts
+def matching_reads(c: dict) -> list[str]:
+    """The settings the configured matcher reads (`pipeline.match_views`)."""
+    backend = c["matching"]["backend"]
+    learned = ["matching.checkpoint", "matching.allow_pickle"] if backend in ("mast3r", "dust3r", "vggt") else []
+    chunks = ["matching.vggt_chunk", "matching.vggt_overlap"] if backend == "vggt" else []
+    return ["matching.backend", "matching.pairs", "matching.pointmap_size", "matching.image_size", "matching.min_conf",
+            "matching.symmetrize", "matching.focal_from_input", "matching.focal_prior_px", *INPUT_K, *learned, *chunks]
 
 
 def _jsonable(value):
@@ -87,13 +83,14 @@ def read_views(ws: Workspace, image: StageRef, clips: list[StageRef], plan: Plan
 
 # --- ingest -------------------------------------------------------------------------------------------------------
 
-INGEST = StageCache(stage="input", version="1", parts=lambda p: [p["digest"], p["settings"]])
+INGEST = StageCache(stage="input", version="1", reads=("input",), unkeyed=("path",))     # its content: `digest`
 
 
 @task(name="ingest-image", cache_policy=INGEST, **PERSIST)
-def ingest_image(ws: Workspace, path: str, digest: str, settings: InputSettings) -> StageRef:
+def ingest_image(ws: Workspace, path: str, digest: str, config: LiftConfig) -> StageRef:
     """Check the photo, crop and resize it to the working resolution; store it as `image` [H, W, 3] uint8."""
     key = INGEST.key(locals())
+    settings = config.input
     image, found = read_input_image(path, settings.min_side, settings.max_side)
     if found != digest:
         raise ImageError(f"{path}: the file changed while it was being lifted; start again")
@@ -109,14 +106,13 @@ def ingest_image(ws: Workspace, path: str, digest: str, settings: InputSettings)
 
 # --- stage 1: one clip --------------------------------------------------------------------------------------------
 
-GENERATE = StageCache(stage="clip", version="1", parts=lambda p: [p["anchor"].key, p["clip_id"],
-                                                                 *trajectory_parts(p["config"]),
-                                                                 *_generation_parts(p["config"], p["clip_id"])])
+# `devices`: the GPUs a stage holds while it computes (`pipeline.stage_devices`): where it runs, not what it computes.
+GENERATE = StageCache(stage="clip", version="1", reads=generation_reads, unkeyed=("devices",))
 
 
 @task(name="generate-clip", cache_policy=GENERATE, **PERSIST)
-def generate_clip(ws: Workspace, image: StageRef, anchor: StageRef, clip_id: str, plan: Plan,
-                  config: LiftConfig) -> StageRef:
+def generate_clip(ws: Workspace, image: StageRef, anchor: StageRef, clip_id: str, plan: Plan, config: LiftConfig,
+                  devices: list[str]) -> StageRef:
     """Generate clip `clip_id` of `plan` from its anchor (the input image, or the parent clip's last frame); store
     `frames` [T, H, W, 3] uint8 chunked per frame, frame 0 = the anchor."""
     key = GENERATE.key(locals())
@@ -125,7 +121,7 @@ def generate_clip(ws: Workspace, image: StageRef, anchor: StageRef, clip_id: str
     anchor_frame = read_array(store, anchor, "image") if anchor.stage == "input" else \
         read_array(store, anchor, "frames")[-1]
     check_stop()
-    with cpu_threads(), holding(pipeline.stage_devices(config, "clip")):     # it runs in the lift's thread runner
+    with cpu_threads(), holding(devices):     # it runs in the lift's thread runner
         frames, facts = pipeline.generate_clip(plan, clip, anchor_frame, config,
                                                ProgressBar(f"clip {clip.id}", get_run_logger(), "step"))
     group = ws.group(image.image, "clip", key)
@@ -136,16 +132,16 @@ def generate_clip(ws: Workspace, image: StageRef, anchor: StageRef, clip_id: str
 
 # --- stage 3a: monocular depth --------------------------------------------------------------------------------------
 
-DEPTH = StageCache(stage="mono-depth", version="1",
-                   parts=lambda p: [p["image"].key, [c.key for c in p["clips"]], p["config"].depth])
+DEPTH = StageCache(stage="mono-depth", version="1", reads=depth_model_reads, unkeyed=("devices",))
 
 
 @task(name="estimate-depth", cache_policy=DEPTH, **PERSIST)
-def estimate_depth(ws: Workspace, image: StageRef, clips: list[StageRef], plan: Plan, config: LiftConfig) -> StageRef:
+def estimate_depth(ws: Workspace, image: StageRef, clips: list[StageRef], plan: Plan, config: LiftConfig,
+                   devices: list[str]) -> StageRef:
     """Monocular depth of every view; store `mono` [V, H, W] float32 with its kind (depth or disparity)."""
     key = DEPTH.key(locals())
     views = read_views(ws, image, clips, plan)
-    with holding(pipeline.stage_devices(config, "depth")):
+    with holding(devices):
         maps, facts = pipeline.estimate_depths(views, config.depth, ProgressBar("depth", get_run_logger(), "view"))
     group = ws.group(image.image, "mono-depth", key)
     ws.store().write_array(group, "mono", maps, chunks=(1,) + maps.shape[1:], attrs={"kind": facts["kind"]})
@@ -155,9 +151,7 @@ def estimate_depth(ws: Workspace, image: StageRef, clips: list[StageRef], plan: 
 
 # --- stage 2: matching ----------------------------------------------------------------------------------------------
 
-MATCH = StageCache(stage="pointmaps", version="1",
-                   parts=lambda p: [p["image"].key, [c.key for c in p["clips"]], p["config"].matching,
-                                    p["config"].generation.fov_x_deg])
+MATCH = StageCache(stage="pointmaps", version="1", reads=matching_reads, unkeyed=("devices",))
 
 
 PAIR_ARRAYS = ("pts_i", "pts_j_in_i", "conf_i", "conf_j")
@@ -165,14 +159,15 @@ CHUNK_ARRAYS = ("frames", "c2w", "pts", "conf")
 
 
 @task(name="match-views", cache_policy=MATCH, **PERSIST)
-def match_views(ws: Workspace, image: StageRef, clips: list[StageRef], plan: Plan, config: LiftConfig) -> StageRef:
+def match_views(ws: Workspace, image: StageRef, clips: list[StageRef], plan: Plan, config: LiftConfig,
+                devices: list[str]) -> StageRef:
     """Pointmaps of the pair graph (chain: each view with its predecessor); store pairs [P, 2] and the pointmaps
     pts_i, pts_j_in_i [P, h, w, 3], conf_i, conf_j [P, h, w] float32 (each in the pair's first camera). A multi-view
     matcher (vggt) stores its chunks instead, their views one after another: chunk [M] (which chunk), frames [M]
     (which view), c2w [M, 4, 4] float64 (camera to chunk), pts [M, h, w, 3] (own camera frame), conf [M, h, w]."""
     key = MATCH.key(locals())
     views = read_views(ws, image, clips, plan)
-    with holding(pipeline.stage_devices(config, "matching")):
+    with holding(devices):
         result, facts = pipeline.match_views(views, plan, config.matching, pipeline.input_K(config),
                                              ProgressBar("matching", get_run_logger(),
                                                          "chunk" if config.matching.backend == "vggt" else "pair"))
@@ -204,7 +199,7 @@ def read_matches(ws: Workspace, ref: StageRef) -> list[PairPointmaps] | list[Vie
 
 # --- stage 2b: global alignment -------------------------------------------------------------------------------------
 
-ALIGN = StageCache(stage="registration", version="1", parts=lambda p: [p["matches"].key, p["config"].alignment])
+ALIGN = StageCache(stage="registration", version="1", reads=("alignment",))
 REGISTRATION_ARRAYS = ("c2w", "K", "depth", "conf", "points", "colours")
 
 
@@ -240,8 +235,7 @@ def read_registration(ws: Workspace, ref: StageRef) -> Registration:
 
 # --- stage 3b: depth calibration ----------------------------------------------------------------------------------
 
-CALIBRATE = StageCache(stage="depth", version="1",
-                       parts=lambda p: [p["mono"].key, p["registration"].key, p["config"].depth])
+CALIBRATE = StageCache(stage="depth", version="1", reads=("depth.calibration", "depth.min_conf"))
 
 
 @task(name="calibrate-depth", cache_policy=CALIBRATE, **PERSIST)
@@ -265,14 +259,12 @@ def calibrate_depth(ws: Workspace, image: StageRef, mono: StageRef, registration
 
 # --- stage 4: training ------------------------------------------------------------------------------------------------
 
-TRAIN = StageCache(stage="gaussians", version="2",
-                   parts=lambda p: [p["registration"].key, p["calibrated"].key, *trajectory_parts(p["config"]),
-                                    p["config"].training])
+TRAIN = StageCache(stage="gaussians", version="2", reads=("training",), unkeyed=("devices",))
 
 
 @task(name="train", cache_policy=TRAIN, **PERSIST)
 def train(ws: Workspace, image: StageRef, clips: list[StageRef], registration: StageRef, calibrated: StageRef,
-          plan: Plan, config: LiftConfig) -> StageRef:
+          plan: Plan, config: LiftConfig, devices: list[str]) -> StageRef:
     """Distortion-aware training from the registered points; store the canonical Gaussians (means [N, 3], quats
     [N, 4] wxyz, log_scales [N, 3], opacity_logits [N], sh [N, 16, 3]) and the training log. A killed run resumes
     from `<workspace>/checkpoints/<key>.pt`."""
@@ -285,7 +277,7 @@ def train(ws: Workspace, image: StageRef, clips: list[StageRef], registration: S
         logger.warning(warning)
     checkpoint = ws.checkpoints / f"{key}.pt"
     rasterizer_ready(config.training)
-    with holding(pipeline.stage_devices(config, "training")):
+    with holding(devices):
         gaussians, log = pipeline.train_gaussians(views, reg, depth, plan, config.training, checkpoint,
                                                   ProgressBar("training", logger), lpips)
     store, group = ws.store(), ws.group(image.image, "gaussians", key)

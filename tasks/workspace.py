@@ -8,9 +8,15 @@ stage by the content of its inputs.
     <workspace>/timings/       how long each stage key took to compute (the reports of cached re-runs show it)
     <workspace>/repairs/       why a cached stage was recomputed (its output damaged, or an input recomputed)
 
-A stage's key is a digest of its stage name, its algorithm version, the keys of the references it reads and the digests
-of the settings sections it depends on, so equal inputs give equal keys on any machine, a changed setting changes the
-key of that stage and of everything after it, and nothing before it.
+    <workspace>/digests/       the content digest of each file a setting names (a checkpoint, a camera path), by the
+                               file's size, modification time and inode, so a large file is read once
+
+A stage's key is made from everything the stage reads (`StageCache.key`): its name and algorithm version, and every
+parameter of its task by name: a stage reference by its key, the config by the settings the stage declares it reads
+(`reads`; a setting naming a file or folder by the digest of its content), any other value by its content, and nothing
+for the workspace and the parameters the stage declares `unkeyed` (a path whose content another parameter keys, the
+GPUs it holds). So equal inputs give equal keys on any machine, a changed setting changes the key of the stages that
+read it and of everything after them, and nothing else; tests/test_cache_keys.py records what each stage reads.
 
 Before a cached result is used, its output is checked (`StageCache.compute_key`): a group that is missing, incomplete
 or damaged (lift_core.store), or older than one of its inputs (an input was recomputed since), is removed with its
@@ -19,19 +25,24 @@ record, and the stage computes again; the reason goes to the log and to `repairs
 
 from __future__ import annotations
 
+import dataclasses
 import hashlib
 import json
 import os
 import time
+import uuid
 from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+import numpy as np
+
 from prefect.cache_policies import CachePolicy
 from prefect.logging import get_logger
 from pydantic import BaseModel, ConfigDict
 
+from lift_core.config import LiftConfig, setting_kind, setting_leaves, value_at
 from lift_core.store import FORMAT, Store
 
 
@@ -67,6 +78,40 @@ class Workspace(BaseModel):
     @staticmethod
     def group(image: str, stage: str, key: str) -> str:
         return f"{Store.image_group(image)}/{stage}/{key}"
+
+    def path_digest(self, path: str) -> str:
+        """The SHA-256 of a file's bytes, or of a folder's files (their relative paths and contents; hidden entries
+        and __pycache__ left out); "missing" when nothing is there. Each file's digest is kept in `digests/` with its
+        size, modification time and inode, so a checkpoint of gigabytes is read once."""
+        root = Path(path).expanduser()
+        if root.is_file():
+            return self._file_digest(root)
+        if not root.is_dir():
+            return "missing"
+        files = sorted(f for f in root.rglob("*") if f.is_file() and not any(
+            part.startswith(".") or part == "__pycache__" for part in f.relative_to(root).parts))
+        return digest([[f.relative_to(root).as_posix(), self._file_digest(f)] for f in files])
+
+    def _file_digest(self, path: Path) -> str:
+        path = path.resolve()
+        stat = path.stat()
+        seen = [stat.st_size, stat.st_mtime_ns, stat.st_ino]
+        memo = Path(self.root) / "digests" / f"{hashlib.sha256(str(path).encode()).hexdigest()[:24]}.json"
+        try:
+            record = json.loads(memo.read_text())
+            if record["path"] == str(path) and record["stat"] == seen:
+                return record["sha256"]
+        except (OSError, ValueError, KeyError):
+            pass
+        h = hashlib.sha256()
+        with open(path, "rb") as f:
+            while block := f.read(1 << 20):
+                h.update(block)
+        memo.parent.mkdir(exist_ok=True)
+        tmp = memo.with_suffix(f".{uuid.uuid4().hex}.tmp")
+        tmp.write_text(json.dumps({"path": str(path), "stat": seen, "sha256": h.hexdigest()}))
+        tmp.replace(memo)
+        return h.hexdigest()
 
     def record_seconds(self, key: str, seconds: float) -> None:
         """Keep how long the stage of `key` took to compute (`timings/<key>.json`, written whole), for the reports
@@ -149,20 +194,91 @@ def input_refs(value) -> list[StageRef]:
     return []
 
 
+def key_value(value: Any) -> Any:
+    """What of a task parameter's value enters a cache key: a stage reference's key, a settings model's values, an
+    array's dtype, shape and bytes' digest, a dataclass's fields (a trajectory plan), containers element by element."""
+    if isinstance(value, StageRef):
+        return value.key
+    if isinstance(value, BaseModel):
+        return value.model_dump(mode="json")
+    if isinstance(value, np.ndarray):
+        return {"dtype": str(value.dtype), "shape": list(value.shape),
+                "sha256": hashlib.sha256(np.ascontiguousarray(value).tobytes()).hexdigest()}
+    if dataclasses.is_dataclass(value) and not isinstance(value, type):
+        return {f.name: key_value(getattr(value, f.name)) for f in dataclasses.fields(value)}
+    if isinstance(value, dict):
+        return {str(k): key_value(v) for k, v in value.items()}
+    if isinstance(value, list | tuple):
+        return [key_value(v) for v in value]
+    if value is None or isinstance(value, str | int | float | bool):
+        return value
+    raise TypeError(f"a {type(value).__name__} cannot be part of a cache key: declare the parameter `unkeyed` or "
+                    "say in `keyed_as` what of it is keyed")
+
+
+ALL_SETTINGS = ("*",)
+
+
+def declared_settings(paths: list[str] | tuple[str, ...]) -> list[str]:
+    """The settings (dotted leaves of the config) that `paths` name: a leaf itself, a section every leaf under it,
+    "*" all; placement settings left out. An unknown path raises ValueError."""
+    leaves = setting_leaves()
+    chosen = set()
+    for path in paths:
+        under = list(leaves) if path == "*" else [p for p in leaves if p == path or p.startswith(path + ".")]
+        if not under:
+            raise ValueError(f"{path!r} is no setting or section of the config")
+        chosen.update(under)
+    return sorted(p for p in chosen if setting_kind(p) != "placement")
+
+
 @dataclass
 class StageCache(CachePolicy):
-    """Cache policy of a stage task: the key is `<stage>-<digest of version and parts(inputs)>`; before Prefect looks
-    the key up, a record whose output is missing or incomplete (deleted data, a crash mid-write) is dropped, so the
-    stage runs again instead of returning a reference to nothing."""
+    """Cache policy of a stage task: the key is `<stage>-<digest>` of the stage, its `version` and every parameter of
+    the task by name (the module docstring): the config by the settings `reads` names (a list, or a function of the
+    config's `model_dump(mode="json")` when they depend on the backend), `unkeyed` parameters left out, a parameter in
+    `keyed_as` by what its function returns. Before Prefect looks the key up, a record whose output is missing or
+    incomplete (deleted data, a crash mid-write) is dropped, so the stage runs again instead of returning a
+    reference to nothing."""
 
     stage: str = ""
     version: str = "1"
-    parts: Callable[[dict], list] | None = None
+    reads: Callable[[dict], list[str]] | tuple[str, ...] = ()
+    unkeyed: tuple[str, ...] = ()
+    keyed_as: dict[str, Callable[[Any], Any]] = dataclasses.field(default_factory=dict)
     ready: Callable[[dict, str, str], bool] = zarr_output_ready
     output: Callable[[dict, str, str], str] | None = zarr_output_group     # its Zarr group; None: the record is all
 
+    def settings_read(self, config: LiftConfig) -> list[str]:
+        """The settings of `config` this stage's key covers."""
+        return declared_settings(self.reads(config.model_dump(mode="json")) if callable(self.reads) else self.reads)
+
     def key(self, inputs: dict) -> str:
-        return f"{self.stage}-{digest(self.stage, self.version, FORMAT, *self.parts(inputs))}"
+        ws = next((v for v in inputs.values() if isinstance(v, Workspace)), None)
+        parts = {}
+        for name, value in sorted(inputs.items()):
+            if name in self.unkeyed or isinstance(value, Workspace):
+                continue
+            if name in self.keyed_as:
+                parts[name] = key_value(self.keyed_as[name](value))
+            elif isinstance(value, LiftConfig):
+                parts[name] = self._settings_part(value, ws)
+            else:
+                parts[name] = key_value(value)
+        return f"{self.stage}-{digest(self.stage, self.version, FORMAT, parts)}"
+
+    def _settings_part(self, config: LiftConfig, ws: "Workspace | None") -> dict:
+        data = config.model_dump(mode="json")
+        part = {}
+        for path in self.settings_read(config):
+            value = value_at(data, path)
+            if value is not None and setting_kind(path) == "path":
+                if ws is None:
+                    raise ValueError(f"{self.stage}: a file setting ({path}) is keyed by its content, which needs "
+                                     "the workspace among the task's parameters")
+                value = {"content": ws.path_digest(value)}
+            part[path] = value
+        return part
 
     def compute_key(self, task_ctx, inputs: dict, flow_parameters: dict, **kwargs) -> str:
         key = self.key(inputs)

@@ -1,6 +1,7 @@
 """Frame generation: the articulated runner, the weight-free warp generator and the user's own clips."""
 
 import json
+from pathlib import Path
 
 import cv2
 import numpy as np
@@ -14,7 +15,6 @@ from lift_core.generation.frames import FramesError, FramesGenerator
 from lift_core.generation.warp import WarpGenerator
 from lift_core.synthetic import default_intrinsics, make_scene, render
 from lift_core.trajectory import plan_trajectory
-from tasks.stages import _frames_source_digest
 
 RS = RenderSettings(width=256, height=256, supersample=2)
 
@@ -118,12 +118,26 @@ def test_generate_command_writes_clips_and_cameras(tmp_path, capsys):
     assert "not a readable image" in capsys.readouterr().err
 
 
-def test_frames_backend_keys_follow_the_content_of_each_clips_own_files(tmp_path):
-    (tmp_path / "left").mkdir()
-    (tmp_path / "left" / "000.png").write_bytes(b"frame a")
-    (tmp_path / "right.mp4").write_bytes(b"video b")
-    config = LiftConfig(generation={"backend": "frames", "frames_dir": str(tmp_path)})
-    left, right = _frames_source_digest(config, "left"), _frames_source_digest(config, "right")
-    (tmp_path / "left" / "000.png").write_bytes(b"frame a, edited")
-    assert _frames_source_digest(config, "left") != left and _frames_source_digest(config, "right") == right
-    assert left != right
+def test_a_frames_clip_is_keyed_by_the_content_of_the_frames_folder_not_its_path(tmp_path):
+    from lift_core.trajectory import plan_trajectory
+    from tasks.stages import GENERATE
+    from tasks.workspace import StageRef, Workspace
+
+    folder = tmp_path / "frames"
+    (folder / "left").mkdir(parents=True)
+    (folder / "left" / "000.png").write_bytes(b"frame a")
+    (folder / "right.mp4").write_bytes(b"video b")
+    ws = Workspace.open(tmp_path / "ws")
+    ref = StageRef(stage="input", key="input-0", image="0", group="")
+
+    def key(frames_dir: Path) -> str:
+        config = LiftConfig(generation={"backend": "frames", "frames_dir": str(frames_dir)})
+        return GENERATE.key({"ws": ws, "image": ref, "anchor": ref, "clip_id": "left", "devices": [],
+                             "plan": plan_trajectory(config.trajectory), "config": config})
+
+    first = key(folder)
+    (folder / "left" / "000.png").write_bytes(b"frame a, edited")
+    edited = key(folder)
+    assert edited != first
+    folder.rename(tmp_path / "moved")
+    assert key(tmp_path / "moved") == edited          # the same files elsewhere: the same clip
