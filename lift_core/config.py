@@ -10,8 +10,8 @@ from __future__ import annotations
 
 import functools
 import hashlib
-import typing
 import json
+import typing
 from pathlib import Path
 from typing import Any, Literal
 

@@ -37,7 +37,6 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-
 from prefect.cache_policies import CachePolicy
 from prefect.logging import get_logger
 from pydantic import BaseModel, ConfigDict
