@@ -67,6 +67,15 @@ def group_parts(group: str) -> tuple[str, str, str]:
     return (parts[1] if len(parts) > 1 else ""), (parts[-2] if len(parts) > 2 else ""), parts[-1]
 
 
+def not_damage(exc: BaseException) -> bool:
+    """An error that says nothing about the stored data: the file system failing to read it (I/O, permissions, a
+    stale NFS handle) or memory running out. Raised as it is, so the run fails with its cause and the group stays;
+    damage (a checksum, decompression or digest failure, a missing file or key, unreadable metadata) is named and
+    recomputed."""
+    missing = FileNotFoundError | NotADirectoryError | IsADirectoryError
+    return isinstance(exc, MemoryError) or (isinstance(exc, OSError) and not isinstance(exc, missing))
+
+
 def _read_failure(exc: Exception) -> str:
     """What a failed read of an array means, in words."""
     text = str(exc)
@@ -141,7 +150,9 @@ class Store:
         try:
             attrs = self._group[group].attrs
             return float(attrs["completed_at"]) if attrs.get("complete") else None
-        except Exception:
+        except Exception as exc:
+            if not_damage(exc):
+                raise
             return None
 
     def set_attrs(self, group: str, **attrs) -> None:
@@ -158,7 +169,9 @@ class Store:
         """Whether the group exists, its metadata reads and it was marked complete (unreadable metadata: False)."""
         try:
             return bool(self._group[group].attrs.get("complete", False))
-        except Exception:            # missing (KeyError), or a damaged zarr.json (a parse error of any kind)
+        except Exception as exc:     # missing (KeyError), or a damaged zarr.json (a parse error of any kind)
+            if not_damage(exc):
+                raise
             return False
 
     def read_array(self, path: str) -> tuple[np.ndarray, dict]:
@@ -168,36 +181,71 @@ class Store:
         if not self.is_complete(group):
             raise IncompleteError(f"{self.root}: group {group!r} is not complete (its writer crashed or is still "
                                   "running); re-run the stage that writes it")
+        array, attrs = self._open_array(group, name)
         try:
-            a = self._group[path]
-            attrs = dict(a.attrs)
-            if a.nchunks_initialized < a.nchunks:
-                raise DamagedError(self.root, group, name, f"{a.nchunks - a.nchunks_initialized} of {a.nchunks} "
-                                   "chunks missing")
-            values = a[...]
+            values = array[...]
+        except Exception as exc:
+            if not_damage(exc):
+                raise
+            raise DamagedError(self.root, group, name, _read_failure(exc)) from exc
+        if array_digest(values) != attrs["sha256"]:
+            raise DamagedError(self.root, group, name, "its contents differ from what was written")
+        del attrs["sha256"]
+        return values, attrs
+
+    def _open_array(self, group: str, name: str):
+        """(the zarr array `<group>/<name>`, its attributes with the recorded digest); raise DamagedError when its
+        metadata, chunks or digest are missing or unreadable."""
+        try:
+            array = self._group[f"{group}/{name}"]
+            attrs = dict(array.attrs)
+            if array.nchunks_initialized < array.nchunks:
+                raise DamagedError(self.root, group, name, f"{array.nchunks - array.nchunks_initialized} of "
+                                   f"{array.nchunks} chunks missing")
         except DamagedError:
             raise
         except Exception as exc:
+            if not_damage(exc):
+                raise
             raise DamagedError(self.root, group, name, _read_failure(exc)) from exc
-        expected = attrs.pop("sha256", None)
-        if expected is None:               # never finished writing (or rewritten right now by another writer)
+        if attrs.get("sha256") is None:       # never finished writing (or rewritten right now by another writer)
             raise DamagedError(self.root, group, name, "no digest recorded: its writing did not finish")
-        if array_digest(values) != expected:
+        return array, attrs
+
+    def _check_array(self, group: str, name: str) -> None:
+        """Read `<group>/<name>` back a slab of chunks along its first axis at a time, its digest computed as it
+        goes (C order, so equal to `array_digest` of the whole): it never holds more than one row of chunks."""
+        array, attrs = self._open_array(group, name)
+        h = hashlib.sha256(f"{np.dtype(array.dtype).str}{array.shape}".encode())
+        try:
+            if array.ndim == 0:
+                h.update(np.ascontiguousarray(array[...]).tobytes())
+            else:
+                step = array.chunks[0]
+                for start in range(0, array.shape[0], step):
+                    h.update(np.ascontiguousarray(array[start:start + step]).tobytes())
+        except Exception as exc:
+            if not_damage(exc):
+                raise
+            raise DamagedError(self.root, group, name, _read_failure(exc)) from exc
+        if h.hexdigest() != attrs["sha256"]:
             raise DamagedError(self.root, group, name, "its contents differ from what was written")
-        return values, attrs
 
     def damage(self, group: str) -> str | None:
         """What is wrong with a group that should be complete ("array: reason"), or None when every array it lists
-        reads back as written."""
+        reads back as written (checked chunk by chunk, `_check_array`). An error that is not damage (`not_damage`:
+        I/O, permissions, memory) is raised, not reported."""
         try:
             attrs = dict(self._group[group].attrs)
         except Exception as exc:
+            if not_damage(exc):
+                raise
             return f"unreadable metadata ({type(exc).__name__})" if not isinstance(exc, KeyError) else "missing"
         if not attrs.get("complete"):
             return "not complete"
         for name in attrs.get("arrays", []):
             try:
-                self.read_array(f"{group}/{name}")
+                self._check_array(group, name)
             except DamagedError as exc:
                 return f"{name}: {exc.reason}"
         return None

@@ -208,6 +208,35 @@ def test_a_damaged_chunk_is_named_and_its_stage_and_dependants_recomputed(first,
     assert json.loads(capsys.readouterr().out.strip().splitlines()[-1])["damaged"] == []
 
 
+def test_an_io_error_under_the_store_fails_the_run_with_its_cause_and_deletes_nothing(first, photo, tmp_path,
+                                                                                        monkeypatch):
+    """Reads of one clip's group raising OSError(EIO), as a failing disk or NFS server does: the re-run fails naming
+    the error, and the clip's group and its cached record are still there; once the reads work, the same run is
+    served from the cache (all but the export into the new run folder)."""
+    import errno
+
+    import zarr.storage._local as local
+
+    ws = tmp_path / "ws"
+    shutil.copytree(first["ws"], ws)
+    clip = sorted((ws / "store.zarr" / "images" / first["report"]["image"]["digest"] / "clip").iterdir())[0]
+    get = local._get
+
+    def failing(path, *args):
+        if clip.name in Path(path).as_posix():
+            raise OSError(errno.EIO, "Input/output error", str(path))
+        return get(path, *args)
+
+    monkeypatch.setattr(local, "_get", failing)
+    state = run_lift(photo, ws, tmp_path / "run")
+    assert state.is_failed() and "Input/output error" in state.message
+    assert (clip / "zarr.json").is_file() and (ws / "results" / clip.name).is_file()
+    assert not (ws / "repairs").exists() or not list((ws / "repairs").iterdir())
+    monkeypatch.setattr(local, "_get", get)
+    states = stage_states(run_lift(photo, ws, tmp_path / "run").result())
+    assert {stage: state for stage, state in states.items() if state != "Cached"} == {"export": "Completed"}
+
+
 def test_damaged_depth_and_gaussians_recompute_from_calibration_on(first, photo, tmp_path):
     """The calibrated depth's chunk overwritten and the Gaussians' chunk cut short; the same lift again: calibration
     and training (damaged) and what follows recompute, everything before stays cached."""

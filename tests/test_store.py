@@ -159,3 +159,60 @@ def test_workspace_verify_repair_removes_the_damaged_group_and_its_record(tmp_pa
     assert repaired["repaired"] and not (ws.results / "clip-2").exists() and (ws.results / "clip-1").exists()
     assert store.stage_groups() == ["images/abc/clip/clip-1"]
     assert "frames" in ws.repair("clip-2", since=0.0)
+
+
+def test_an_io_error_or_memory_error_is_raised_as_it_is_not_taken_for_damage(tmp_path, monkeypatch):
+    """Only damage is damage: reads of one group's files raising OSError(EIO) (or EACCES, or memory running out)
+    reach the caller as that error from `damage`, `read_array` and `is_complete`, and the group stays; a flipped
+    byte in a chunk of another group is still named as damage."""
+    import errno
+
+    import zarr.storage._local as local
+
+    store = Store(tmp_path / "ws.zarr")
+    values = np.random.default_rng(0).random((6, 8, 5)).astype(np.float32)
+    for key in ("sick", "flipped"):
+        store.write_array(f"images/x/depth/{key}", "depth", values, chunks=(1, 8, 5))
+        store.mark_complete(f"images/x/depth/{key}")
+    get = local._get
+    for error in (OSError(errno.EIO, "Input/output error"), PermissionError(errno.EACCES, "Permission denied"),
+                  MemoryError()):
+        def failing(path, *args, error=error):
+            if "/sick/" in Path(path).as_posix():
+                raise error
+            return get(path, *args)
+
+        monkeypatch.setattr(local, "_get", failing)
+        for call in (lambda: store.damage("images/x/depth/sick"), lambda: store.read_array("images/x/depth/sick/depth"),
+                     lambda: store.is_complete("images/x/depth/sick")):
+            with pytest.raises(type(error)):
+                call()
+        monkeypatch.setattr(local, "_get", get)
+    assert store.damage("images/x/depth/sick") is None            # nothing was removed or marked
+    chunk = sorted((tmp_path / "ws.zarr" / "images/x/depth/flipped/depth/c").rglob("*"))[-1]
+    raw = bytearray(chunk.read_bytes())
+    raw[-3] ^= 0xFF
+    chunk.write_bytes(bytes(raw))
+    assert "CRC32C" in store.damage("images/x/depth/flipped")
+
+
+def test_the_check_reads_an_array_a_row_of_chunks_at_a_time_to_the_digest_of_the_whole(tmp_path, monkeypatch):
+    """`damage` streams: it never reads more than one first-axis chunk of an array at once, and its digest is that of
+    the whole array (a changed value anywhere is found)."""
+    import zarr
+
+    store = Store(tmp_path / "ws.zarr")
+    values = np.random.default_rng(1).random((7, 6, 4))
+    store.write_array("images/x/pointmaps/k", "pts", values, chunks=(2, 3, 4))
+    store.mark_complete("images/x/pointmaps/k")
+    largest = []
+    getitem = zarr.Array.__getitem__
+
+    def recording(array, selection):
+        out = getitem(array, selection)
+        largest.append(np.asarray(out).shape[0] if np.ndim(out) else 0)
+        return out
+
+    monkeypatch.setattr(zarr.Array, "__getitem__", recording)
+    assert store.damage("images/x/pointmaps/k") is None
+    assert largest and max(largest) == 2
