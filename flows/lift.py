@@ -38,7 +38,7 @@ from tasks.stages import (
     read_gaussians,
     train,
 )
-from tasks.workspace import StageRef, Workspace
+from tasks.workspace import StageRef, Workspace, experiment_identity
 
 
 def flow_error(state) -> str:
@@ -68,12 +68,15 @@ class RunOptions(BaseModel):
 class LiftOptions(RunOptions):
     """Options of a lift besides the image (the deployment's parameters)."""
 
-    out: str | None = Field(default=None, description="run folder (default <workspace>/runs/<image stem>-<digest>)")
+    out: str | None = Field(default=None, description="run folder (default <workspace>/runs/<image stem>-<experiment "
+                            "identity>: one per photo, config and code)")
 
 
-def run_folder(options: LiftOptions, ws: Workspace, image: str, digest: str) -> Path:
+def run_folder(options: LiftOptions, ws: Workspace, image: str, digest: str, config: LiftConfig) -> Path:
+    """`options.out`, else `<workspace>/runs/<image stem>-<experiment identity>`: one folder per photo, effective
+    config and code (tasks.workspace.experiment_identity), so two presets or overrides never share one."""
     return Path(options.out).expanduser().resolve() if options.out else \
-        Path(ws.root) / "runs" / f"{Path(image).stem}-{digest[:8]}"
+        Path(ws.root) / "runs" / f"{Path(image).stem}-{experiment_identity(ws, config, digest)}"
 
 
 class StageLog:
@@ -147,7 +150,7 @@ def _lift_on_threads(image: str, options: LiftOptions, threads: int) -> dict:
     config = options.resolve()
     _, digest = read_input_image(image, config.input.min_side, config.input.max_side)
     ws = Workspace.open(options.workspace)
-    out = run_folder(options, ws, image, digest)
+    out = run_folder(options, ws, image, digest, config)
     plan = plan_trajectory(config.trajectory)
     log = StageLog(ws, total=len(plan.clips) + 8)
 

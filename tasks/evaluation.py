@@ -190,5 +190,5 @@ def write_method_comparison(ws: Workspace, views: StageRef, source: dict, scores
     write_png(path, picture)
 
 
-SCENE = StageCache(stage="scene", version="2", ready=_row_written, output=None, reads=ALL_SETTINGS,
+SCENE = StageCache(stage="scene", version="2", ready=_row_written, output=None, reads=ALL_SETTINGS, experiment=True,
                    unkeyed=("folder", "options", "scene_deployment"))   # the scene by its digest, the method by `method`

@@ -26,6 +26,7 @@ record, and the stage computes again; the reason goes to the log and to `repairs
 from __future__ import annotations
 
 import dataclasses
+import functools
 import hashlib
 import json
 import os
@@ -231,12 +232,55 @@ def declared_settings(paths: list[str] | tuple[str, ...]) -> list[str]:
     return sorted(p for p in chosen if setting_kind(p) != "placement")
 
 
+def settings_part(config: LiftConfig, paths: list[str], ws: "Workspace | None") -> dict:
+    """{setting: value} of `paths` in `config`, a setting naming a file or folder by the digest of its content."""
+    data = config.model_dump(mode="json")
+    part = {}
+    for path in paths:
+        value = value_at(data, path)
+        if value is not None and setting_kind(path) == "path":
+            if ws is None:
+                raise ValueError(f"a file setting ({path}) is keyed by its content, which needs the workspace")
+            value = {"content": ws.path_digest(value)}
+        part[path] = value
+    return part
+
+
+@functools.cache
+def code_identity() -> str:
+    """The code that computes: the package's version, and the git commit of its checkout where it runs from one
+    (`0.1.0+<commit>`)."""
+    import subprocess
+
+    import lift_core
+
+    root = Path(lift_core.__file__).resolve().parent.parent
+    try:
+        commit = subprocess.run(["git", "-C", str(root), "rev-parse", "HEAD"], capture_output=True, text=True,
+                                timeout=10).stdout.strip() if (root / ".git").exists() else ""
+    except (OSError, subprocess.SubprocessError):
+        commit = ""
+    return f"{lift_core.__version__}+{commit}" if commit else lift_core.__version__
+
+
+STAGE_VERSIONS: dict[str, str] = {}      # every stage's algorithm version, filled as StageCache policies are made
+                                        # (the lift's and the evaluation's are imported wherever a scene is keyed)
+
+
+def experiment_identity(ws: "Workspace", config: LiftConfig, *inputs: Any) -> str:
+    """A 12-hex-digit digest of one experiment: every setting but placement (files by their content), the inputs'
+    digests (`inputs`: the photo's, the method's) and the code (`code_identity`)."""
+    return digest(settings_part(config, declared_settings(ALL_SETTINGS), ws), key_value(list(inputs)),
+                  code_identity())[:12]
+
+
 @dataclass
 class StageCache(CachePolicy):
     """Cache policy of a stage task: the key is `<stage>-<digest>` of the stage, its `version` and every parameter of
     the task by name (the module docstring): the config by the settings `reads` names (a list, or a function of the
     config's `model_dump(mode="json")` when they depend on the backend), `unkeyed` parameters left out, a parameter in
-    `keyed_as` by what its function returns. Before Prefect looks the key up, a record whose output is missing or
+    `keyed_as` by what its function returns; for an `experiment`, also the code (`code_identity`) and every stage's
+    version. Before Prefect looks the key up, a record whose output is missing or
     incomplete (deleted data, a crash mid-write) is dropped, so the stage runs again instead of returning a
     reference to nothing."""
 
@@ -247,6 +291,10 @@ class StageCache(CachePolicy):
     keyed_as: dict[str, Callable[[Any], Any]] = dataclasses.field(default_factory=dict)
     ready: Callable[[dict, str, str], bool] = zarr_output_ready
     output: Callable[[dict, str, str], str] | None = zarr_output_group     # its Zarr group; None: the record is all
+    experiment: bool = False        # a whole experiment's result (a benchmark's row): the code keyed too
+
+    def __post_init__(self):
+        STAGE_VERSIONS[self.stage] = self.version
 
     def settings_read(self, config: LiftConfig) -> list[str]:
         """The settings of `config` this stage's key covers."""
@@ -261,23 +309,13 @@ class StageCache(CachePolicy):
             if name in self.keyed_as:
                 parts[name] = key_value(self.keyed_as[name](value))
             elif isinstance(value, LiftConfig):
-                parts[name] = self._settings_part(value, ws)
+                parts[name] = settings_part(value, self.settings_read(value), ws)
             else:
                 parts[name] = key_value(value)
+        if self.experiment:
+            parts["code"], parts["stage_versions"] = code_identity(), sorted(STAGE_VERSIONS.items())
         return f"{self.stage}-{digest(self.stage, self.version, FORMAT, parts)}"
 
-    def _settings_part(self, config: LiftConfig, ws: "Workspace | None") -> dict:
-        data = config.model_dump(mode="json")
-        part = {}
-        for path in self.settings_read(config):
-            value = value_at(data, path)
-            if value is not None and setting_kind(path) == "path":
-                if ws is None:
-                    raise ValueError(f"{self.stage}: a file setting ({path}) is keyed by its content, which needs "
-                                     "the workspace among the task's parameters")
-                value = {"content": ws.path_digest(value)}
-            part[path] = value
-        return part
 
     def compute_key(self, task_ctx, inputs: dict, flow_parameters: dict, **kwargs) -> str:
         key = self.key(inputs)

@@ -30,8 +30,8 @@ REPO = Path(__file__).resolve().parent.parent
 
 
 def run_lift(image, ws, out, *overrides, config="tiny"):
-    state = lift(str(image), LiftOptions(config=config, set=list(overrides), workspace=str(ws), out=str(out)),
-                 return_state=True)
+    state = lift(str(image), LiftOptions(config=config, set=list(overrides), workspace=str(ws),
+                                         out=str(out) if out else None), return_state=True)
     return state
 
 
@@ -142,12 +142,21 @@ def test_rerun_reports_every_stage_cached_and_rewrites_no_stored_array(first, ph
 
 
 def test_changing_a_training_setting_reruns_training_and_what_follows_only(first, photo):
-    report = run_lift(photo, first["ws"], first["root"] / "run-b", "training.distortion_iterations=10").result()
+    """Into the workspace's default run folders (no --out): the changed experiment and the unchanged one each get a
+    folder of their own (`runs/<stem>-<experiment identity>`), each complete by its own manifest."""
+    report = run_lift(photo, first["ws"], None, "training.distortion_iterations=10").result()
     states = stage_states(report)
     before = [s for s in states if s.startswith("clip")] + ["input", "depth", "matching", "alignment", "calibration"]
     assert all(states[s] == "Cached" for s in before), states
     assert [states[s] for s in ("training", "video", "export")] == ["Completed"] * 3
     assert report["counts"]["iterations"] == 30
+    plain = run_lift(photo, first["ws"], None).result()
+    assert sorted(p.name for p in (first["ws"] / "runs").iterdir()) == sorted(Path(r["out"]).name
+                                                                            for r in (report, plain))
+    for run in (report, plain):
+        manifest = json.loads((Path(run["out"]) / "manifest.json").read_text())
+        assert manifest["key"] == run["keys"]["export"]
+        assert all((Path(run["out"]) / f).is_file() for f in manifest["files"])
 
 
 def test_lost_or_incomplete_data_is_recomputed(first, photo):
@@ -227,11 +236,12 @@ def test_an_io_error_under_the_store_fails_the_run_with_its_cause_and_deletes_no
             raise OSError(errno.EIO, "Input/output error", str(path))
         return get(path, *args)
 
+    repairs = sorted((ws / "repairs").glob("*")) if (ws / "repairs").is_dir() else []
     monkeypatch.setattr(local, "_get", failing)
     state = run_lift(photo, ws, tmp_path / "run")
     assert state.is_failed() and "Input/output error" in state.message
     assert (clip / "zarr.json").is_file() and (ws / "results" / clip.name).is_file()
-    assert not (ws / "repairs").exists() or not list((ws / "repairs").iterdir())
+    assert sorted((ws / "repairs").glob("*")) == repairs if repairs else not (ws / "repairs").exists()
     monkeypatch.setattr(local, "_get", get)
     states = stage_states(run_lift(photo, ws, tmp_path / "run").result())
     assert {stage: state for stage, state in states.items() if state != "Cached"} == {"export": "Completed"}

@@ -266,7 +266,8 @@ def add_parsers(sub) -> None:
     p.add_argument("--config", default="cpu-small", help="config preset or YAML file (default: cpu-small)")
     p.add_argument("--set", action="append", metavar="KEY=VALUE", help="override a setting, e.g. "
                    "training.vanilla_iterations=200 (repeatable)")
-    p.add_argument("--out", help="run folder (default: <workspace>/runs/<image stem>-<digest>)")
+    p.add_argument("--out", help="run folder (default: <workspace>/runs/<image stem>-<identity>, one per photo, "
+                   "effective config and code)")
     p.add_argument("--workspace", help="workspace folder (default: $LIFT3D_WORKSPACE or ~/.cache/lift3d)")
     p.add_argument("--workers", type=int, help="parallel tasks (default 4)")
     p.add_argument("--threads", type=_threads, help="CPU threads of torch and numba (default: the cores this process "
