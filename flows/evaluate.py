@@ -18,7 +18,6 @@
 # validates its parameters from the annotations, which must then be objects, not names.
 
 import json
-import os
 import platform
 import shutil
 import sys
@@ -47,6 +46,7 @@ from lift_core.config import LiftConfig, settings_digest, with_overrides
 from lift_core.evaluation.datasets import DatasetError, not_scenes, read_scene, scene_folders
 from lift_core.evaluation.methods import BASELINES, camera_json
 from lift_core.evaluation.results import summarize, to_html, to_markdown, write_parquet
+from lift_core.store import replaced_whole
 from tasks.accelerator import cpu_threads, scene_threads
 from tasks.evaluation import (
     SCENE,
@@ -190,8 +190,8 @@ def _evaluate_on_threads(dataset: str, folder: str, options: EvaluateOptions) ->
 
 
 def _write_row(scene_out: Path, row: dict) -> dict:
-    scene_out.mkdir(parents=True, exist_ok=True)
-    (scene_out / "row.json").write_text(json.dumps(row, indent=1))
+    with replaced_whole(scene_out / "row.json") as tmp:          # a reader never finds half a row
+        tmp.write_text(json.dumps(row, indent=1))
     return row
 
 
@@ -199,20 +199,20 @@ def _share_input(ws: Workspace, views: StageRef, folder: Path, scene: str, confi
     """Write what another method lifts to be scored on the same terms: <folder>/<scene>.png (the prepared input
     view) and <scene>.json (its camera, the dataset's intrinsics, in the --gaussians layout)."""
     chosen, _ = read_views(ws, views)
-    folder.mkdir(parents=True, exist_ok=True)
-    write_png(folder / f"{scene}.png", chosen[0].image)
+    with replaced_whole(folder / f"{scene}.png") as tmp:
+        write_png(tmp, chosen[0].image)
     camera = camera_json(chosen[0].K, config.input.width, config.input.height, config.training.background)
-    (folder / f"{scene}.json").write_text(json.dumps(camera, indent=1))
+    with replaced_whole(folder / f"{scene}.json") as tmp:
+        tmp.write_text(json.dumps(camera, indent=1))
 
 
 def _share_gaussians(ply: Path, folder: Path, scene: str, camera: dict) -> None:
     """Put a copy of a lift's Gaussians where `--gaussians <folder>` scores them: <folder>/<scene>.ply and
     <scene>.json (its input camera)."""
-    folder.mkdir(parents=True, exist_ok=True)
-    tmp = folder / f".{scene}.ply.{os.getpid()}.{threading.get_ident()}.tmp"
-    shutil.copyfile(ply, tmp)
-    tmp.replace(folder / f"{scene}.ply")
-    (folder / f"{scene}.json").write_text(json.dumps(camera, indent=1))
+    with replaced_whole(folder / f"{scene}.ply") as tmp:
+        shutil.copyfile(ply, tmp)
+    with replaced_whole(folder / f"{scene}.json") as tmp:
+        tmp.write_text(json.dumps(camera, indent=1))
 
 
 @task(name="scene-result", cache_policy=SCENE, **PERSIST)

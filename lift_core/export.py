@@ -17,6 +17,7 @@ from lift_core.alignment import Registration
 from lift_core.cameras import c2w_to_nerfstudio, interpolate_pose, intrinsics, nerfstudio_to_c2w, scale_intrinsics
 from lift_core.config import LiftConfig
 from lift_core.evaluation.colmap import ColmapPoints, write_colmap_text
+from lift_core.images import write_png
 from lift_core.splatting.gaussians import Gaussians, load_ply, save_ply, save_splat
 from lift_core.splatting.render import View, render_view
 from lift_core.trajectory import Plan, plan_trajectory
@@ -180,7 +181,7 @@ def write_run_folder(root: str | Path, key: str, gaussians: Gaussians, video: np
     write_video(root / "video.mp4", video, fps)
     names = [f"frames/{v:04d}.png" for v in range(len(views))]
     for name, view in zip(names, views):
-        cv2.imwrite(str(root / name), cv2.cvtColor(view, cv2.COLOR_RGB2BGR))
+        write_png(root / name, view)
     H, W = views.shape[1:3]
     K = frame_intrinsics(registration, W, H)
     write_colmap_text(root / "sparse" / "0", [Path(n).name for n in names], registration.c2w, K, W, H,
@@ -191,7 +192,7 @@ def write_run_folder(root: str | Path, key: str, gaussians: Gaussians, video: np
     if depth_previews > 0:
         for v in np.unique(np.linspace(0, len(depth) - 1, depth_previews).round().astype(int)):
             previews.append(f"depth/{v:04d}.png")
-            cv2.imwrite(str(root / previews[-1]), cv2.cvtColor(depth_preview(depth[v]), cv2.COLOR_RGB2BGR))
+            write_png(root / previews[-1], depth_preview(depth[v]))
     files = ["gaussians.ply", "gaussians.splat", "video.mp4", "transforms.json", "points.ply",
              "sparse/0/cameras.txt", "sparse/0/images.txt", "sparse/0/points3D.txt", *names, *previews]
     (root / "manifest.json").write_text(json.dumps({"key": key, "files": files}, indent=1))

@@ -84,3 +84,12 @@ def fit_to_size(image: np.ndarray, width: int, height: int) -> np.ndarray:
     interpolation = cv2.INTER_AREA if w > width else cv2.INTER_CUBIC
     return cv2.resize(image, (width, height), interpolation=interpolation)
 
+
+def write_png(path: str | Path, rgb: np.ndarray) -> None:
+    """Write an RGB image [H, W, 3] uint8 as a PNG (the folder made as needed; `lift_core.store.replaced_whole` to
+    replace one whole); raise OSError naming the file when OpenCV cannot write it (a full disk, a read-only folder),
+    instead of leaving it missing or stale without a word."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    if not cv2.imwrite(str(path), cv2.cvtColor(np.ascontiguousarray(rgb), cv2.COLOR_RGB2BGR)):
+        raise OSError(f"{path}: the image could not be written (is the disk full or the folder read-only?)")

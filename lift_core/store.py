@@ -6,7 +6,7 @@ content digest of its bytes (and per dataset scene), arrays with their conventio
         <stage>/<key>/<array>              float32 pointmaps, depth, confidences (Blosc lz4), small poses/intrinsics
 
 Write once, publish atomically: a writer writes a group under a staging name of its own
-(`<parent>/.<key>.writing-<pid>-<thread>`), marks it complete (its `complete` attribute, written last) and publishes
+(`<parent>/.<key>.writing-<uuid>`), marks it complete (its `complete` attribute, written last) and publishes
 it with one rename of its folder to the group's path; a second writer of the same group that finds it published drops
 its own copy and uses the published one. A reader therefore sees a group whole or not at all: a crash, a kill or a
 full disk mid-write leaves only an unpublished staging folder, and readers refuse groups that are not complete. The
@@ -27,6 +27,9 @@ import os
 import shutil
 import threading
 import time
+import uuid
+from collections.abc import Iterator
+from contextlib import contextmanager
 from pathlib import Path
 
 import numpy as np
@@ -54,10 +57,34 @@ class DamagedError(RuntimeError):
                          "damaged group with `lift3d workspace verify WORKSPACE --repair`")
 
 
-def staging_name(group: str) -> str:
-    """Where this process and thread write `group` before publishing it."""
-    parent, _, key = group.rpartition("/")
-    return f"{parent}/.{key}.writing-{os.getpid()}-{threading.get_ident()}"
+@contextmanager
+def replaced_whole(path: str | Path) -> Iterator[Path]:
+    """A temporary path beside `path` (a uuid in its name, so writers in any process, thread or host never share
+    one) to write the new file to; leaving without an error replaces `path` with it in one rename (a reader sees the
+    old file or the new one, never a part), an error removes it. Every file the project replaces goes through it."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(f".{path.stem}.{uuid.uuid4().hex}.tmp{path.suffix}")    # the suffix kept for writers
+                                                                                # that choose the format by it
+    try:
+        yield tmp
+        tmp.replace(path)
+    finally:
+        tmp.unlink(missing_ok=True)
+
+
+_WRITING = threading.local()        # {(store root, group): its staging name} of the groups this thread is writing
+
+
+def staging_name(root: str, group: str) -> str:
+    """Where this thread writes `group` of the store at `root` before publishing it: a name with a uuid of its own,
+    the same for every array the thread writes there until it publishes (no two writers share one, whatever host,
+    process or thread they run in)."""
+    names = _WRITING.__dict__.setdefault("names", {})
+    if (root, group) not in names:
+        parent, _, key = group.rpartition("/")
+        names[(root, group)] = f"{parent}/.{key}.writing-{uuid.uuid4().hex}"
+    return names[(root, group)]
 
 
 def group_parts(group: str) -> tuple[str, str, str]:
@@ -114,7 +141,7 @@ class Store:
         array = np.asarray(array)
         if chunks is None:
             chunks = (1,) + array.shape[1:] if array.dtype == np.uint8 and array.ndim == 4 else array.shape
-        g = self._group.require_group(staging_name(group))         # published by mark_complete
+        g = self._group.require_group(staging_name(self.root, group))     # published by mark_complete
         a = g.create_array(name, shape=array.shape, chunks=chunks, dtype=array.dtype, compressors=CODECS,
                            overwrite=True, config={"write_empty_chunks": True})
         a[...] = array
@@ -125,19 +152,30 @@ class Store:
         """Write the attributes of the group this writer staged (`write_array`) and the names of its arrays, then
         `complete = True` as the very last write, and publish it (module docstring); `completed_at` (seconds since
         the epoch) says when, so a stage can tell an input newer than its output."""
-        staging = staging_name(group)
+        staging = staging_name(self.root, group)
         g = self._group.require_group(staging)
         g.attrs.update({**attrs, "arrays": sorted(g.array_keys()), "completed_at": time.time()})
         g.attrs["complete"] = True
-        self._publish(staging, group)
+        try:
+            self._publish(staging, group)
+        finally:
+            _WRITING.names.pop((self.root, group), None)
 
     def _publish(self, staging: str, group: str) -> None:
+        """Rename the staging folder to the group's path. A published group is never removed in place: one that is
+        whole stays (the staging copy is dropped); a damaged or unfinished one is first renamed aside, then
+        removed, so a reader finds the old folder or the new one at the path, never a half-removed one."""
         source, target = Path(self.root) / staging, Path(self.root) / group
         if self.damage(group) is None:              # another writer published it first, whole: use theirs
             shutil.rmtree(source, ignore_errors=True)
             return
         if target.exists():                         # an unfinished or damaged leftover at the group's path
-            shutil.rmtree(target, ignore_errors=True)
+            aside = target.with_name(f".{target.name}.damaged-{uuid.uuid4().hex}")
+            try:
+                os.rename(target, aside)
+            except FileNotFoundError:               # another writer moved it first
+                pass
+            shutil.rmtree(aside, ignore_errors=True)
         try:
             os.rename(source, target)
         except OSError:                             # published by another writer between the check and the rename

@@ -16,7 +16,6 @@ from __future__ import annotations
 import hashlib
 from pathlib import Path
 
-import cv2
 import numpy as np
 from prefect import get_run_logger, task
 
@@ -24,6 +23,8 @@ from lift_core import pipeline
 from lift_core.config import LiftConfig
 from lift_core.evaluation import methods, protocol
 from lift_core.evaluation.datasets import read_scene
+from lift_core.images import write_png
+from lift_core.store import replaced_whole
 from tasks.accelerator import rasterizer_ready
 from tasks.progress import ProgressBar
 from tasks.stages import INPUT_SIZE, PERSIST, read_gaussians
@@ -86,7 +87,8 @@ def prepare_views(ws: Workspace, kind: str, folder: str, scene_digest: str, conf
     if scene.points is not None:
         store.write_array(group, "points", scene.points)
     png = input_png(ws, key)
-    write_png(png, views[0].image)
+    with replaced_whole(png) as tmp:
+        write_png(tmp, views[0].image)
     facts = {"names": [v.name for v in views], "scene_views": len(scene),
              "fov_x_deg": protocol.fov_x_deg(views[0].K, config.input.width), "input_png": str(png)}
     store.mark_complete(group, **facts)
@@ -129,12 +131,8 @@ def write_comparison(ws: Workspace, views: StageRef, gaussians: StageRef, scores
                      path: Path) -> None:
     """Write the scene's comparison picture (input, first ground-truth view, render at its refined pose) as a PNG."""
     chosen, _, g, background = _scene_inputs(ws, views, gaussians, config)
-    write_png(path, protocol.comparison(g, chosen, scores, background))
-
-
-def write_png(path: Path, rgb: np.ndarray) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    cv2.imwrite(str(path), cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR))
+    with replaced_whole(path) as tmp:
+        write_png(tmp, protocol.comparison(g, chosen, scores, background))
 
 
 def method_source(folder: str, scene: str) -> dict:
@@ -187,7 +185,8 @@ def write_method_comparison(ws: Workspace, views: StageRef, source: dict, scores
     else:
         g, camera, background = _method_inputs(chosen, source, config)
         picture = protocol.comparison(g, chosen, scores, background, camera.c2w)
-    write_png(path, picture)
+    with replaced_whole(path) as tmp:
+        write_png(tmp, picture)
 
 
 SCENE = StageCache(stage="scene", version="2", ready=_row_written, output=None, reads=ALL_SETTINGS, experiment=True,

@@ -31,7 +31,6 @@ import hashlib
 import json
 import os
 import time
-import uuid
 from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
@@ -43,7 +42,7 @@ from prefect.logging import get_logger
 from pydantic import BaseModel, ConfigDict
 
 from lift_core.config import LiftConfig, setting_kind, setting_leaves, value_at
-from lift_core.store import FORMAT, Store
+from lift_core.store import FORMAT, Store, replaced_whole
 
 
 def default_workspace() -> Path:
@@ -107,20 +106,15 @@ class Workspace(BaseModel):
         with open(path, "rb") as f:
             while block := f.read(1 << 20):
                 h.update(block)
-        memo.parent.mkdir(exist_ok=True)
-        tmp = memo.with_suffix(f".{uuid.uuid4().hex}.tmp")
-        tmp.write_text(json.dumps({"path": str(path), "stat": seen, "sha256": h.hexdigest()}))
-        tmp.replace(memo)
+        with replaced_whole(memo) as tmp:
+            tmp.write_text(json.dumps({"path": str(path), "stat": seen, "sha256": h.hexdigest()}))
         return h.hexdigest()
 
     def record_seconds(self, key: str, seconds: float) -> None:
         """Keep how long the stage of `key` took to compute (`timings/<key>.json`, written whole), for the reports
         of the runs the cache serves it to."""
-        path = Path(self.root) / "timings" / f"{key}.json"
-        path.parent.mkdir(exist_ok=True)
-        tmp = path.with_suffix(f".{os.getpid()}.tmp")
-        tmp.write_text(json.dumps({"seconds": round(seconds, 3)}))
-        tmp.replace(path)
+        with replaced_whole(Path(self.root) / "timings" / f"{key}.json") as tmp:
+            tmp.write_text(json.dumps({"seconds": round(seconds, 3)}))
 
     def recorded_seconds(self, key: str) -> float | None:
         """How long the stage of `key` took when it was computed, or None when no run recorded it."""
@@ -140,11 +134,8 @@ class Workspace(BaseModel):
         if group:
             self.store().delete_group(group)
         self.forget(key)
-        path = Path(self.root) / "repairs" / f"{key}.json"
-        path.parent.mkdir(exist_ok=True)
-        tmp = path.with_suffix(f".{os.getpid()}.tmp")
-        tmp.write_text(json.dumps({"reason": reason, "at": time.time()}))
-        tmp.replace(path)
+        with replaced_whole(Path(self.root) / "repairs" / f"{key}.json") as tmp:
+            tmp.write_text(json.dumps({"reason": reason, "at": time.time()}))
 
     def repair(self, key: str, since: float) -> str | None:
         """Why the stage of `key` was recomputed at or after `since` (seconds since the epoch), or None."""

@@ -216,3 +216,51 @@ def test_the_check_reads_an_array_a_row_of_chunks_at_a_time_to_the_digest_of_the
     monkeypatch.setattr(zarr.Array, "__getitem__", recording)
     assert store.damage("images/x/pointmaps/k") is None
     assert largest and max(largest) == 2
+
+
+def test_files_replaced_by_threads_of_one_process_at_once_each_land_whole(tmp_path):
+    """`replaced_whole` gives each writer a temporary name of its own (a uuid): two threads recording one stage's
+    seconds and repair at once never rename each other's file away (pid-only names did), and every read finds a
+    whole file; a write that fails leaves the old file and no temporary one."""
+    import json
+
+    from lift_core.store import replaced_whole
+    from tasks.workspace import Workspace
+
+    ws = Workspace.open(tmp_path / "ws")
+    errors = []
+
+    def record(k: int) -> None:
+        try:
+            for i in range(150):
+                ws.record_seconds("stage-key", k + i / 1000)
+                ws.discard("stage-key", None, f"writer {k}")
+                assert ws.recorded_seconds("stage-key") is not None
+        except Exception as exc:          # noqa: BLE001 - any failure of a writer is the test's failure
+            errors.append(exc)
+
+    threads = [threading.Thread(target=record, args=(k,)) for k in range(2)]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join()
+    assert errors == []
+    assert json.loads((tmp_path / "ws" / "repairs" / "stage-key.json").read_text())["reason"] in ("writer 0", "writer 1")
+    target = tmp_path / "row.json"
+    target.write_text("old")
+    with pytest.raises(RuntimeError), replaced_whole(target) as tmp:
+        tmp.write_text("half")
+        raise RuntimeError("the writer failed")
+    assert target.read_text() == "old" and sorted(p.name for p in tmp_path.iterdir()) == ["row.json", "ws"]
+
+
+def test_an_image_that_cannot_be_written_is_an_error_naming_the_file(tmp_path, monkeypatch):
+    import cv2
+
+    from lift_core.images import write_png
+
+    write_png(tmp_path / "a" / "ok.png", np.zeros((4, 6, 3), np.uint8))
+    assert cv2.imread(str(tmp_path / "a" / "ok.png")).shape == (4, 6, 3)
+    monkeypatch.setattr(cv2, "imwrite", lambda *args: False)        # what OpenCV returns on a full disk
+    with pytest.raises(OSError, match="full.png: the image could not be written"):
+        write_png(tmp_path / "full.png", np.zeros((4, 6, 3), np.uint8))

@@ -31,6 +31,7 @@ import numpy as np
 from lift_core.cameras import intrinsics, llff_to_c2w, nerfstudio_to_c2w, scale_intrinsics
 from lift_core.config import RenderSettings, SceneSettings, TrajectorySettings
 from lift_core.evaluation.colmap import ColmapError, read_colmap, read_colmap_points, write_colmap_text
+from lift_core.images import write_png
 from lift_core.synthetic import default_intrinsics, make_scene, render
 from lift_core.trajectory import plan_trajectory
 
@@ -366,7 +367,7 @@ def write_scene_folder(out: str | Path, scene_settings: SceneSettings, trajector
     for v in range(plan.num_views):
         view = render(scene, plan.c2w[v], K, settings)
         name = f"{v:04d}.png"
-        cv2.imwrite(str(out / "images" / name), cv2.cvtColor(view.rgb, cv2.COLOR_RGB2BGR))
+        write_png(out / "images" / name, view.rgb)
         np.save(out / "depth" / f"{v:04d}.npy", view.depth)
         names.append(name)
     write_colmap_text(out / "sparse" / "0", names, plan.c2w, K, settings.width, settings.height)

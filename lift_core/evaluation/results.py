@@ -13,8 +13,6 @@ from __future__ import annotations
 import base64
 import fcntl
 import html
-import os
-import threading
 from contextlib import contextmanager
 from pathlib import Path
 
@@ -22,6 +20,8 @@ import cv2
 import numpy as np
 import pyarrow as pa
 import pyarrow.parquet as pq
+
+from lift_core.store import replaced_whole
 
 ROW_KEY = ("dataset", "scene", "method", "config_digest")
 METRICS = ("psnr", "ssim", "lpips", "lpips_vgg", "l1", "psnr_before", "ssim_before", "lpips_before",
@@ -64,9 +64,8 @@ def write_parquet(rows: list[dict], path: str | Path) -> int:
         every = kept + rows
         columns = list(dict.fromkeys(k for r in every for k in r))       # pyarrow takes the columns of row 0 alone
         table = pa.Table.from_pylist([{k: r.get(k) for k in columns} for r in every])
-        tmp = path.with_name(f".{path.name}.{os.getpid()}.{threading.get_ident()}.tmp")
-        pq.write_table(table, tmp)
-        tmp.replace(path)                      # never a half-written results file
+        with replaced_whole(path) as tmp:      # never a half-written results file
+            pq.write_table(table, tmp)
     return table.num_rows
 
 

@@ -17,6 +17,7 @@ import cv2
 import numpy as np
 
 from lift_core.generation.base import ClipRequest, FrameGenerator, run_plan
+from lift_core.images import write_png
 from lift_core.trajectory import Plan
 
 IMAGE_SUFFIXES = {".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff", ".webp"}
@@ -110,7 +111,7 @@ def write_clips(out: str | Path, generator: FrameGenerator, plan: Plan, image: n
         folder = out / "clips" / clip.id
         folder.mkdir(parents=True, exist_ok=True)
         for k, frame in enumerate(frames):
-            cv2.imwrite(str(folder / f"{k:03d}.png"), cv2.cvtColor(frame, cv2.COLOR_RGB2BGR))
+            write_png(folder / f"{k:03d}.png", frame)
         done.append(clip.id)
         if on_clip is not None:
             on_clip(len(done), len(plan.clips), clip.id)

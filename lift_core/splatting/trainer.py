@@ -10,8 +10,6 @@ A killed run resumes from its last checkpoint (the full state: Gaussians, field,
 from __future__ import annotations
 
 import dataclasses
-import os
-import threading
 import time
 from collections.abc import Callable
 from pathlib import Path
@@ -26,6 +24,7 @@ from lift_core.splatting.gaussians import PARAMS, Gaussians
 from lift_core.splatting.losses import psnr, ssim
 from lift_core.splatting.rasterize import RenderOutput, resolve_backend
 from lift_core.splatting.render import View, render_view
+from lift_core.store import replaced_whole
 
 
 def training_device(setting: str, rasterizer: str = "auto") -> tuple[torch.device, str]:
@@ -170,12 +169,8 @@ class Trainer:
         """Write the full training state atomically (a crash mid-write keeps the previous checkpoint)."""
         if self.checkpoint is None:
             return
-        tmp = self.checkpoint.with_name(f".{self.checkpoint.name}.{os.getpid()}.{threading.get_ident()}.tmp")
-        try:
+        with replaced_whole(self.checkpoint) as tmp:     # each writer its own temporary file; the last wins whole
             torch.save(self._state(), tmp)
-            tmp.replace(self.checkpoint)            # each writer its own temporary file, the last one wins whole
-        finally:
-            tmp.unlink(missing_ok=True)
 
     def _load(self) -> None:
         state = torch.load(self.checkpoint, map_location="cpu", weights_only=True)
