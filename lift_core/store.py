@@ -151,7 +151,7 @@ class Store:
     def mark_complete(self, group: str, **attrs) -> None:
         """Write the attributes of the group this writer staged (`write_array`) and the names of its arrays, then
         `complete = True` as the very last write, and publish it (module docstring); `completed_at` (seconds since
-        the epoch) says when, so a stage can tell an input newer than its output."""
+        the epoch) says when."""
         staging = staging_name(self.root, group)
         g = self._group.require_group(staging)
         g.attrs.update({**attrs, "arrays": sorted(g.array_keys()), "completed_at": time.time()})
@@ -183,15 +183,20 @@ class Store:
                 raise
             shutil.rmtree(source, ignore_errors=True)
 
-    def completed_at(self, group: str) -> float | None:
-        """When a complete group was marked complete; None for an incomplete or unreadable one."""
+    def contents(self, group: str) -> str | None:
+        """A digest of what a complete group holds (its arrays' names and the SHA-256 each recorded), read from
+        metadata only; None for a missing, incomplete or unreadable group. Equal bytes give an equal digest however
+        often the group was recomputed."""
         try:
             attrs = self._group[group].attrs
-            return float(attrs["completed_at"]) if attrs.get("complete") else None
+            if not attrs.get("complete"):
+                return None
+            sums = [[name, self._group[f"{group}/{name}"].attrs["sha256"]] for name in attrs.get("arrays", [])]
         except Exception as exc:
             if not_damage(exc):
                 raise
             return None
+        return hashlib.sha256(json.dumps(sums).encode()).hexdigest()
 
     def set_attrs(self, group: str, **attrs) -> None:
         """Update a group's descriptive attributes (never `complete`: that is `mark_complete`'s)."""

@@ -5,8 +5,9 @@ name while they compute (`lift_core.pipeline.stage_devices`). In one process tha
 the Prefect API, so that the clips of a level never run two models on one GPU at once; work on the CPU holds nothing.
 Across processes and machines (work-pool runs, Dask workers sharing a GPU) nothing is held unless the user names a
 Prefect global concurrency limit in LIFT3D_GPU_LIMIT (`prefect gcl create gpu --limit 1`, then LIFT3D_GPU_LIMIT=gpu
-where the runs start): such a stage then also holds one slot of it while it computes, through the server's API. A
-cached stage holds nothing: the cache answers before the stage's body runs.
+where the runs start): such a stage then also holds one slot of it while it computes, through the server's API. Its
+wait for a slot hears a stop request every few seconds and ends with an error after LIFT3D_GPU_WAIT_S (a day unless
+set). A cached stage holds nothing: the cache answers before the stage's body runs.
 
 On the CPU a scene (a lift, or an evaluated scene with its lift) runs its torch and numba work on `threads` threads
 (`cpu_threads`): the cores this process may use divided by the scenes it runs at once, unless the user sets it. The
@@ -22,6 +23,7 @@ from __future__ import annotations
 import os
 import sys
 import threading
+import time
 from collections.abc import Iterator, Sequence
 from contextlib import ExitStack, contextmanager
 from contextvars import ContextVar
@@ -41,6 +43,9 @@ GPU_LIMIT = "LIFT3D_GPU_LIMIT"      # names a Prefect global concurrency limit h
 _LOCKS: dict[str, threading.Lock] = {}
 _LOCKS_GUARD = threading.Lock()
 WAIT_STEP_S = 0.5                   # how often a stage waiting for a device looks for a stop request
+GPU_WAIT = "LIFT3D_GPU_WAIT_S"      # the longest a stage waits for a LIFT3D_GPU_LIMIT slot, in seconds
+DEFAULT_GPU_WAIT_S = 24 * 3600.0
+SLOT_STEP_S = 2.0                   # how long one ask for a slot waits before the stage looks for a stop request
 _SCENE_THREADS: ContextVar[int | None] = ContextVar("lift3d_scene_threads", default=None)
 
 
@@ -108,13 +113,31 @@ def holding(devices: Sequence[str]) -> Iterator[None]:
             stack.callback(lock.release)
         limit = os.environ.get(GPU_LIMIT)
         if limit:
-            try:
-                stack.enter_context(concurrency(limit, occupy=1, strict=True))
-            except ConcurrencySlotAcquisitionError as exc:
-                raise RuntimeError(f"{GPU_LIMIT}={limit}: the Prefect server has no global concurrency limit of "
-                                   f"that name ({exc}); create it (prefect gcl create {limit} --limit 1) or unset "
-                                   f"{GPU_LIMIT}") from None
+            _hold_slot(stack, limit)
         yield
+
+
+def _hold_slot(stack: ExitStack, limit: str) -> None:
+    """Take one slot of the global concurrency limit `limit` into `stack`, asking the server again every
+    SLOT_STEP_S seconds and hearing a stop request between asks; after LIFT3D_GPU_WAIT_S seconds without one, an
+    error that says so."""
+    wait = float(os.environ.get(GPU_WAIT, DEFAULT_GPU_WAIT_S))
+    deadline = time.monotonic() + wait
+    while True:
+        try:
+            stack.enter_context(concurrency(limit, occupy=1, strict=True,
+                                            timeout_seconds=min(SLOT_STEP_S, max(0.1, deadline - time.monotonic()))))
+            return
+        except ConcurrencySlotAcquisitionError as exc:
+            raise RuntimeError(f"{GPU_LIMIT}={limit}: the Prefect server has no global concurrency limit of that "
+                               f"name ({exc}); create it (prefect gcl create {limit} --limit 1) or unset "
+                               f"{GPU_LIMIT}") from None
+        except TimeoutError:
+            check_stop()
+            if time.monotonic() >= deadline:
+                raise RuntimeError(f"{GPU_LIMIT}={limit}: no slot came free in {wait:g} s ({GPU_WAIT}); another "
+                                   "run holds the GPU (`prefect gcl inspect " f"{limit}` says which), or raise "
+                                   f"{GPU_WAIT}") from None
 
 
 def rasterizer_ready(training: TrainingSettings | None = None) -> None:

@@ -7,6 +7,7 @@ stage by the content of its inputs.
     <workspace>/checkpoints/   training checkpoints, by stage key (a killed training resumes from them)
     <workspace>/timings/       how long each stage key took to compute (the reports of cached re-runs show it)
     <workspace>/repairs/       why a cached stage was recomputed (its output damaged, or an input recomputed)
+    <workspace>/inputs/        the contents (digests) of each stage key's inputs when it computed
 
     <workspace>/digests/       the content digest of each file a setting names (a checkpoint, a camera path), by the
                                file's size, modification time and inode, so a large file is read once
@@ -19,8 +20,10 @@ GPUs it holds). So equal inputs give equal keys on any machine, a changed settin
 read it and of everything after them, and nothing else; tests/test_cache_keys.py records what each stage reads.
 
 Before a cached result is used, its output is checked (`StageCache.compute_key`): a group that is missing, incomplete
-or damaged (lift_core.store), or older than one of its inputs (an input was recomputed since), is removed with its
-record, and the stage computes again; the reason goes to the log and to `repairs/<key>.json` for the run's report.
+or damaged (lift_core.store), or computed from inputs whose contents have changed since (an input recomputed to other
+bytes; compared by the digests in `inputs/<key>.json`, never by clocks), is removed with its record, and the stage
+computes again; the reason goes to the log and to `repairs/<key>.json` for the run's report. An input recomputed to
+the same bytes leaves what depends on it cached.
 """
 
 from __future__ import annotations
@@ -115,6 +118,18 @@ class Workspace(BaseModel):
         of the runs the cache serves it to."""
         with replaced_whole(Path(self.root) / "timings" / f"{key}.json") as tmp:
             tmp.write_text(json.dumps({"seconds": round(seconds, 3)}))
+
+    def record_inputs(self, key: str, contents: dict) -> None:
+        """Keep the contents its inputs had when the stage of `key` computed (`inputs/<key>.json`): the cached
+        result is stale once they differ."""
+        with replaced_whole(Path(self.root) / "inputs" / f"{key}.json") as tmp:
+            tmp.write_text(json.dumps(contents))
+
+    def recorded_inputs(self, key: str) -> dict | None:
+        try:
+            return json.loads((Path(self.root) / "inputs" / f"{key}.json").read_text())
+        except (OSError, ValueError):
+            return None
 
     def recorded_seconds(self, key: str) -> float | None:
         """How long the stage of `key` took when it was computed, or None when no run recorded it."""
@@ -311,32 +326,39 @@ class StageCache(CachePolicy):
     def compute_key(self, task_ctx, inputs: dict, flow_parameters: dict, **kwargs) -> str:
         key = self.key(inputs)
         ws: Workspace = inputs["ws"]
-        if not (ws.results / key).is_file():
-            return key                             # nothing cached: the stage computes anyway
-        group = self.output(inputs, key, self.stage) if self.output else None
-        reason = self.problem(ws, inputs, key, group)
-        if reason:
+        contents = input_contents(ws, inputs)
+        if (ws.results / key).is_file():
+            group = self.output(inputs, key, self.stage) if self.output else None
+            reason = self.problem(ws, inputs, key, group, contents)
+            if not reason:
+                return key                         # served from the cache
             ws.discard(key, group, reason)
+        ws.record_inputs(key, contents)            # the stage computes from these
         return key
 
-    def problem(self, ws: Workspace, inputs: dict, key: str, group: str | None) -> str | None:
-        """Why the cached result of `key` cannot be used, or None."""
+    def problem(self, ws: Workspace, inputs: dict, key: str, group: str | None, contents: dict) -> str | None:
+        """Why the cached result of `key` cannot be used, or None: its output missing, incomplete or damaged, or an
+        input's contents not those it was computed from (by digest, never by time)."""
         store = ws.store()
         if not self.ready(inputs, key, self.stage):
             damage = store.damage(group) if group else None
             return f"its output is {damage}" if damage and damage not in ("missing", "not complete") \
                 else "its output is missing or incomplete"
-        if group:
-            damage = store.damage(group)
-            if damage:
-                return f"its output {group} is damaged ({damage})"
-            made = store.completed_at(group)
-        else:
-            made = (ws.results / key).stat().st_mtime
+        if group and (damage := store.damage(group)):
+            return f"its output {group} is damaged ({damage})"
+        recorded = ws.recorded_inputs(key)
+        if recorded is None:
+            return "the contents of its inputs were not recorded (a workspace of an older layout)"
         for ref in input_refs(inputs):
-            if ref.group and (when := store.completed_at(ref.group)) is not None and made is not None and when > made:
-                return f"its input {ref.key} was recomputed"
+            if ref.group and recorded.get(ref.group) != contents.get(ref.group):
+                return f"its input {ref.key} was recomputed with other contents"
         return None
+
+
+def input_contents(ws: Workspace, inputs: dict) -> dict[str, str | None]:
+    """{group: `Store.contents`} of every stage reference among a task's parameters that has a group."""
+    store = ws.store()
+    return {ref.group: store.contents(ref.group) for ref in input_refs(inputs) if ref.group}
 
 
 def verify(ws: Workspace, repair: bool = False) -> dict:

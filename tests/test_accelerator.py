@@ -14,7 +14,7 @@ import pytest
 from lift_core import pipeline
 from lift_core.config import load_config, with_overrides
 from tasks import stages
-from tasks.accelerator import GPU_LIMIT, holding
+from tasks.accelerator import GPU_LIMIT, GPU_WAIT, holding
 from tasks.progress import StopRequested, stop_on_signals
 
 
@@ -122,3 +122,17 @@ def test_the_global_concurrency_limit_a_user_names_is_held_while_a_stage_compute
         assert client.read_global_concurrency_limit_by_name(name).active_slots == 0
         with holding([]):                      # CPU work takes no slot
             assert client.read_global_concurrency_limit_by_name(name).active_slots == 0
+        # Another run holds the only slot: the wait hears a stop request, and gives up after LIFT3D_GPU_WAIT_S.
+        from prefect.concurrency.sync import concurrency
+
+        with concurrency(name, occupy=1, strict=True):
+            with stop_on_signals() as token:
+                threading.Timer(0.5, token.request).start()
+                started = time.monotonic()
+                with pytest.raises(StopRequested), holding(["cuda:0"]):
+                    pass
+                assert time.monotonic() - started < 10
+            monkeypatch.setenv(GPU_WAIT, "1")
+            with pytest.raises(RuntimeError, match=f"{GPU_LIMIT}={name}: no slot came free in 1 s"), \
+                    holding(["cuda:0"]):
+                pass

@@ -6,7 +6,7 @@ import ast
 from pathlib import Path
 
 REPO = Path(__file__).resolve().parent.parent
-GROUND = ("lift_core.cameras", "lift_core.config", "lift_core.store", "lift_core.images")
+GROUND = ("lift_core.cameras", "lift_core.config", "lift_core.store", "lift_core.images", "lift_core.checkpoints")
 
 
 def modules(package: str) -> dict[str, Path]:

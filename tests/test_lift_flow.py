@@ -159,7 +159,14 @@ def test_changing_a_training_setting_reruns_training_and_what_follows_only(first
         assert all((Path(run["out"]) / f).is_file() for f in manifest["files"])
 
 
-def test_lost_or_incomplete_data_is_recomputed(first, photo):
+def test_lost_or_incomplete_data_is_recomputed_and_what_follows_only_where_its_contents_changed(first, photo,
+                                                                                                  tmp_path):
+    """The registration left unfinished and exported files deleted: both are computed again. The registration comes
+    back byte for byte (a CPU run), so what was computed from it stays cached (staleness is by content, not by
+    time); the registration recomputed to other bytes (as a GPU need not give the same bytes twice) re-runs
+    calibration and what follows, and nothing before it."""
+    from tasks.stages import REGISTRATION_ARRAYS
+
     ws = Workspace.open(first["ws"])
     store = ws.store()
     registration = f"images/{first['report']['image']['digest']}/registration/{first['report']['keys']['registration']}"
@@ -169,21 +176,34 @@ def test_lost_or_incomplete_data_is_recomputed(first, photo):
     shutil.rmtree(first["out"] / "frames")                              # and exported files deleted by hand
     report = run_lift(photo, first["ws"], first["out"]).result()
     states = stage_states(report)
-    assert states["alignment"] == "Completed" and states["export"] == "Completed"
-    # what was computed from the lost registration is computed again from the new one (a generator on a GPU need
-    # not give the same bytes twice); what came before it stays cached
     reasons = {row["stage"]: row.get("recomputed") for row in report["stages"]}
-    assert states["calibration"] == states["training"] == "Completed" and states["matching"] == "Cached"
+    assert states["alignment"] == "Completed" and states["export"] == "Completed"
     assert reasons["alignment"] == "its output is missing or incomplete"
-    assert reasons["calibration"] == f"its input {report['keys']['registration']} was recomputed"
-    assert np.allclose(store.read_array(f"{registration}/c2w")[0], c2w_before, atol=1e-6)
+    assert np.array_equal(store.read_array(f"{registration}/c2w")[0], c2w_before)
+    assert [states[s] for s in ("matching", "calibration", "training", "video")] == ["Cached"] * 4
     assert len(list((first["out"] / "frames").glob("*.png"))) == 13
+
+    shutil.copytree(first["ws"], tmp_path / "ws")              # in a copy: the module's later tests read `first`
+    store = Workspace.open(tmp_path / "ws").store()
+    arrays = {name: store.read_array(f"{registration}/{name}")[0] for name in REGISTRATION_ARRAYS}
+    attrs = {k: v for k, v in store.group_attrs(registration).items() if k not in ("complete", "arrays",
+                                                                                  "completed_at")}
+    shutil.rmtree(Path(store.root) / registration)                      # the same key, recomputed to other bytes
+    for name, values in arrays.items():
+        store.write_array(registration, name, values + 1e-9 if name == "c2w" else values)
+    store.mark_complete(registration, **attrs)
+    report = run_lift(photo, tmp_path / "ws", tmp_path / "run").result()
+    states = stage_states(report)
+    reasons = {row["stage"]: row.get("recomputed") for row in report["stages"]}
+    assert [states[s] for s in ("matching", "alignment")] == ["Cached"] * 2
+    assert [states[s] for s in ("calibration", "training", "video", "export")] == ["Completed"] * 4
+    assert reasons["calibration"] == f"its input {report['keys']['registration']} was recomputed with other contents"
 
 
 def test_a_damaged_chunk_is_named_and_its_stage_and_dependants_recomputed(first, photo, tmp_path, capsys):
     """Ten bytes over one frames chunk of one clip and the pointmaps' chunk cut short, in a copy of a workspace: the
-    re-run (with a training setting changed) recomputes that clip, what depends on it and the pointmaps; the other
-    clips stay cached; `lift3d workspace verify` names the damage, and --repair removes it."""
+    re-run (with a training setting changed) recomputes that clip and the pointmaps; the other clips, and the depth
+    of the clip that comes back byte for byte, stay cached; `lift3d workspace verify` names the damage, and --repair removes it."""
     from flows.cli import main
 
     ws = tmp_path / "ws"
@@ -211,7 +231,7 @@ def test_a_damaged_chunk_is_named_and_its_stage_and_dependants_recomputed(first,
     recomputed = next(row for name, row in rows.items() if name.startswith("clip ") and row["state"] == "Completed")
     assert "damaged" in recomputed["recomputed"] and "frames" in recomputed["recomputed"]
     assert "damaged" in rows["matching"]["recomputed"] and rows["input"]["state"] == "Cached"
-    assert rows["depth"]["state"] == "Completed" and "was recomputed" in rows["depth"]["recomputed"]
+    assert rows["depth"]["state"] == "Cached"          # the clip came back byte for byte: its depth stands
     assert "recomputed: its output" in (tmp_path / "run" / "report.md").read_text()
     assert main(["workspace", "verify", str(ws), "--json"]) == 0
     assert json.loads(capsys.readouterr().out.strip().splitlines()[-1])["damaged"] == []
@@ -249,7 +269,8 @@ def test_an_io_error_under_the_store_fails_the_run_with_its_cause_and_deletes_no
 
 def test_damaged_depth_and_gaussians_recompute_from_calibration_on(first, photo, tmp_path):
     """The calibrated depth's chunk overwritten and the Gaussians' chunk cut short; the same lift again: calibration
-    and training (damaged) and what follows recompute, everything before stays cached."""
+    and training (damaged) recompute, everything before stays cached, and so does the video (the Gaussians come back
+    byte for byte)."""
     ws = tmp_path / "ws"
     shutil.copytree(first["ws"], ws)
     root = ws / "store.zarr" / "images" / first["report"]["image"]["digest"]
@@ -269,7 +290,8 @@ def test_damaged_depth_and_gaussians_recompute_from_calibration_on(first, photo,
     assert all(rows[s]["state"] == "Cached" for s in rows if s.startswith("clip ") or s in ("input", "depth",
                                                                                            "matching", "alignment"))
     assert "damaged" in rows["calibration"]["recomputed"] and "damaged" in rows["training"]["recomputed"]
-    assert [rows[s]["state"] for s in ("calibration", "training", "video", "export")] == ["Completed"] * 4
+    assert [rows[s]["state"] for s in ("calibration", "training", "export")] == ["Completed"] * 3
+    assert rows["video"]["state"] == "Cached"        # training came back byte for byte: its video stands
     assert {k: v for k, v in report["keys"].items() if k != "export"} == \
         {k: v for k, v in keys.items() if k != "export"}            # the same stages, computed again
 

@@ -13,6 +13,7 @@ import torch
 from PIL import Image
 
 from lift_core.alignment import register
+from lift_core.checkpoints import CheckpointError
 from lift_core.config import AlignmentSettings, MatchingSettings, TrajectorySettings
 from lift_core.evaluation.registration import registration_errors, synthetic_source
 from lift_core.matching import MatchingError, make_matcher, pair_graph, run_matcher
@@ -79,7 +80,7 @@ def test_released_layout_loads_without_pickle_and_unsafe_files_are_refused(check
     assert loaded.patch_embed_cls == "PatchEmbedDust3R"              # upstream's loading rewrite
     unsafe = {"args": argparse.Namespace(model=TINY_MODELS[backend][1], hook=_Opaque()), "model": model.state_dict()}
     torch.save(unsafe, tmp_path / "unsafe.pth")
-    with pytest.raises(MatchingError, match="pickled Python objects.*allow_pickle: true"):
+    with pytest.raises(CheckpointError, match="pickled Python objects.*allow_pickle: true"):
         make_matcher(settings(tmp_path / "unsafe.pth", backend))
     assert make_matcher(settings(tmp_path / "unsafe.pth", backend, allow_pickle=True)).model is not None
     torch.save({"args": argparse.Namespace(model="__import__('os').system('true')"), "model": {}}, tmp_path / "x.pth")

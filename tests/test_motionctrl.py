@@ -8,6 +8,7 @@ import numpy as np
 import pytest
 import torch
 
+from lift_core.checkpoints import CheckpointError
 from lift_core.config import MotionCtrlSettings, TrajectorySettings
 from lift_core.generation.base import clip_request
 from lift_core.generation.motionctrl import (
@@ -255,7 +256,7 @@ def test_sgm_checkpoint_round_trip_and_known_names():
 def test_pickled_checkpoints_are_refused_unless_allowed(tmp_path):
     path = tmp_path / "motionctrl_svd.ckpt"
     torch.save({"state_dict": {"w": torch.ones(2)}, "args": argparse.Namespace(lr=1)}, path)
-    with pytest.raises(MotionCtrlError, match="allow_pickle: true"):
+    with pytest.raises(CheckpointError, match="allow_pickle: true"):
         load_state_dict(path, allow_pickle=False)
     assert torch.equal(load_state_dict(path, allow_pickle=True)["w"], torch.ones(2))
 

@@ -17,6 +17,7 @@ import pytest
 import torch
 
 from lift_core.cameras import make_c2w
+from lift_core.checkpoints import CheckpointError
 from lift_core.config import ViewCrafterSettings
 from lift_core.generation import viewcrafter as vc
 from lift_core.generation.base import ClipRequest
@@ -160,7 +161,7 @@ def test_missing_or_wrong_files_are_errors_naming_the_setting(tiny, tmp_path, on
         vc.load_model(ViewCrafterSettings(checkpoint=str(tiny["checkpoint"])))
     with pytest.raises(vc.ViewCrafterError, match="code_dir .* is not a clone of ViewCrafter"):
         vc.load_model(ViewCrafterSettings(code_dir=str(tmp_path), checkpoint=str(tiny["checkpoint"])))
-    with pytest.raises(vc.ViewCrafterError, match="checkpoint: no such file"):
+    with pytest.raises(CheckpointError, match="generation.viewcrafter.checkpoint = .*model.ckpt: no such file"):
         vc.load_model(settings_of(tiny, checkpoint=str(tmp_path / "model.ckpt")))
     with pytest.raises(vc.ViewCrafterError, match="config: no such file"):
         vc.load_model(settings_of(tiny, config=str(tmp_path / "tiny.yaml")))
@@ -174,7 +175,7 @@ def test_missing_or_wrong_files_are_errors_naming_the_setting(tiny, tmp_path, on
 def test_a_pickled_checkpoint_is_refused_unless_allowed(tiny, tmp_path, on_cpu):
     state = torch.load(tiny["checkpoint"], weights_only=True)
     torch.save({**state, "hyper_parameters": argparse.Namespace(lr=1e-5)}, tmp_path / "pickled.ckpt")
-    with pytest.raises(vc.ViewCrafterError, match="allow_pickle"):
+    with pytest.raises(CheckpointError, match="allow_pickle"):
         vc.load_model(settings_of(tiny, checkpoint=str(tmp_path / "pickled.ckpt")))
     _, model = vc.load_model(settings_of(tiny, checkpoint=str(tmp_path / "pickled.ckpt"), allow_pickle=True))
     assert torch.equal(next(iter(model.state_dict().values())), next(iter(state["state_dict"].values())))

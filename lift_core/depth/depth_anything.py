@@ -24,6 +24,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
+from lift_core.checkpoints import load_checkpoint
 from lift_core.depth.base import DepthError, MonoDepth, check_image
 
 MEAN = np.array([0.485, 0.456, 0.406])
@@ -225,7 +226,6 @@ def load_depth_anything(checkpoint: str | None, metric_max_depth: float | None =
     """Return (the transformers port patched by `make_upstream_exact`, in eval mode; True when it predicts metric
     depth) from a transformers model folder or an upstream `.pth` state dict."""
     try:
-        import torch
         from transformers import AutoModelForDepthEstimation, DepthAnythingForDepthEstimation
     except ImportError:
         raise DepthError("Depth Anything V2 needs the `models` extra: pip install -e '.[models]'") from None
@@ -242,11 +242,7 @@ def load_depth_anything(checkpoint: str | None, metric_max_depth: float | None =
             raise DepthError(f"{path}: a relative model (depth_estimation_type: relative) but depth.metric_max_depth "
                              "is set; set it to null, or use a metric checkpoint")
     else:
-        try:
-            state = torch.load(path, map_location="cpu", weights_only=True)
-        except Exception as exc:   # weights_only refuses anything but tensors and plain containers
-            raise DepthError(f"{path}: not a plain state dict ({exc.__class__.__name__}); pass upstream's "
-                             "depth_anything_v2_vit*.pth or a transformers model folder") from None
+        state = load_checkpoint(path, "depth.checkpoint")      # upstream's .pth: a plain state dict
         if not isinstance(state, dict):
             raise DepthError(f"{path}: holds a {type(state).__name__}, not a state dict")
         model = DepthAnythingForDepthEstimation(upstream_config(state, metric_max_depth))

@@ -33,6 +33,7 @@ import numpy as np
 import torch
 
 from lift_core.cameras import c2w_to_w2c
+from lift_core.checkpoints import load_checkpoint
 from lift_core.config import MotionCtrlSettings
 from lift_core.generation.base import ClipRequest
 
@@ -287,17 +288,7 @@ def sgm_to_diffusers(state_dict: dict[str, torch.Tensor], unet, source: str = "t
 def load_state_dict(path: Path, allow_pickle: bool) -> dict[str, torch.Tensor]:
     """Load a checkpoint's tensors without pickle (safetensors or `torch.load(weights_only=True)`); a pickled one only
     with `allow_pickle`. A DiffusionEngine checkpoint's `state_dict` entry is unwrapped."""
-    if path.suffix == ".safetensors":
-        from safetensors.torch import load_file
-
-        return load_file(str(path))
-    try:
-        data = torch.load(path, map_location="cpu", weights_only=True)
-    except Exception as exc:   # torch raises UnpicklingError (or RuntimeError) for objects weights_only refuses
-        if not allow_pickle:
-            raise MotionCtrlError(f"{path} holds pickled Python objects, which are refused by default; if you trust "
-                                  "the file set generation.motionctrl.allow_pickle: true") from exc
-        data = torch.load(path, map_location="cpu", weights_only=False)
+    data = load_checkpoint(path, "generation.motionctrl.checkpoint", allow_pickle, "generation.motionctrl.allow_pickle")
     return data.get("state_dict", data) if isinstance(data, dict) else data
 
 

@@ -27,7 +27,6 @@ from __future__ import annotations
 import importlib
 import importlib.machinery
 import importlib.util
-import pickle
 import sys
 from collections.abc import Callable
 from contextlib import nullcontext
@@ -39,6 +38,7 @@ import numpy as np
 import torch
 
 from lift_core.cameras import c2w_to_w2c
+from lift_core.checkpoints import load_checkpoint
 from lift_core.config import ViewCrafterSettings
 from lift_core.generation.base import ClipRequest
 from lift_core.generation.warp import forward_splat
@@ -136,21 +136,13 @@ def read_state_dict(path: str | None, allow_pickle: bool) -> dict[str, torch.Ten
     their 16-character `_forward_module.` prefix), as upstream's `load_model_checkpoint` reads them."""
     if not path:
         raise ViewCrafterError("generation.viewcrafter.checkpoint is not set: the release's model.ckpt")
-    file = Path(path).expanduser()
-    if not file.is_file():
-        raise ViewCrafterError(f"generation.viewcrafter.checkpoint: no such file {file}")
-    try:
-        state = torch.load(file, map_location="cpu", weights_only=True)
-    except pickle.UnpicklingError as exc:
-        if not allow_pickle:
-            raise ViewCrafterError(f"{file} holds pickled objects beyond tensors; set "
-                                   "generation.viewcrafter.allow_pickle: true only if you trust the file") from exc
-        state = torch.load(file, map_location="cpu", weights_only=False)
+    state = load_checkpoint(path, "generation.viewcrafter.checkpoint", allow_pickle,
+                            "generation.viewcrafter.allow_pickle")
     if "state_dict" in state:
         return dict(state["state_dict"])
     if "module" in state:
         return {key[16:]: value for key, value in state["module"].items()}
-    raise ViewCrafterError(f"{file} has neither a `state_dict` nor a `module` (keys: {sorted(state)[:5]})")
+    raise ViewCrafterError(f"{path} has neither a `state_dict` nor a `module` (keys: {sorted(state)[:5]})")
 
 
 def sampler_device(code, name: str) -> torch.device:

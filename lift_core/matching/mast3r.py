@@ -32,6 +32,7 @@ from pathlib import Path
 
 import numpy as np
 
+from lift_core.checkpoints import load_checkpoint
 from lift_core.config import MatchingSettings
 from lift_core.matching.base import (
     MatchingError,
@@ -109,7 +110,6 @@ def load_model(path: Path, allow_pickle: bool, network: Network = NETWORKS["mast
     import argparse
     import importlib
 
-    import torch
 
     try:
         import dust3r  # noqa: F401  (first: it puts croco's modules on sys.path, which mast3r's imports rely on)
@@ -118,14 +118,8 @@ def load_model(path: Path, allow_pickle: bool, network: Network = NETWORKS["mast
         raise MatchingError(network.install_hint()) from None
     if path.is_dir():
         return model_class.from_pretrained(str(path))
-    try:
-        with torch.serialization.safe_globals([argparse.Namespace]):
-            ckpt = torch.load(path, map_location="cpu", weights_only=True)
-    except Exception as exc:   # weights_only refuses other pickled objects (UnpicklingError, RuntimeError)
-        if not allow_pickle:
-            raise MatchingError(f"{path} holds pickled Python objects beyond the model's arguments; if you trust the "
-                                "file set matching.allow_pickle: true") from exc
-        ckpt = torch.load(path, map_location="cpu", weights_only=False)
+    ckpt = load_checkpoint(path, "matching.checkpoint", allow_pickle, "matching.allow_pickle",
+                           safe=[argparse.Namespace])     # the model's arguments, as the released .pth hold them
     if not (isinstance(ckpt, dict) and "model" in ckpt and hasattr(ckpt.get("args"), "model")):
         raise MatchingError(f"{path} is not a {network.label} checkpoint: expected {{'args': Namespace(model=...), "
                             "'model': state_dict}, as the released .pth files hold")

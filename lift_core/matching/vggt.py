@@ -30,6 +30,7 @@ from pathlib import Path
 import numpy as np
 
 from lift_core.cameras import make_c2w, quat_wxyz_to_rotmat, w2c_to_c2w
+from lift_core.checkpoints import load_checkpoint
 from lift_core.config import MatchingSettings
 from lift_core.matching.base import (
     MatchingError,
@@ -124,15 +125,7 @@ def load_model(path: Path, build: Callable | None = None):
         model = VGGT.from_pretrained(str(path))
         model.track_head = model.point_head = None
         return model
-    if path.suffix == ".safetensors":
-        from safetensors.torch import load_file
-
-        state = load_file(str(path))
-    else:
-        try:
-            state = torch.load(path, map_location="cpu", weights_only=True)
-        except Exception as exc:
-            raise MatchingError(f"{path} is not a plain state dict (VGGT-1B's model.pt is one): {exc}") from None
+    state = load_checkpoint(path, "matching.checkpoint")       # VGGT-1B's model.pt is a plain state dict
     if not isinstance(state, dict) or not all(isinstance(v, torch.Tensor) for v in state.values()):
         raise MatchingError(f"{path} is not a VGGT state dict: expected parameter names mapped to tensors")
     model = (build or build_model)()
