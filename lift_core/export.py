@@ -1,11 +1,16 @@
 """The files a lift run hands to other tools, written into its run folder (`write_run_folder`): the Gaussians as PLY and
 .splat, the novel-view video (its camera path and the mp4), every view with its registered camera as a COLMAP text
 model and a nerfstudio transforms.json, the coloured point cloud, depth previews, and last a manifest naming the
-export's key. `read_transforms_json` and `render_run` read a run folder back."""
+export's key, every file and its SHA-256 (`run_folder_damage` checks them); the folder is staged and swapped in
+whole. `read_transforms_json` and `render_run` read a run folder back."""
 
 from __future__ import annotations
 
+import hashlib
 import json
+import os
+import shutil
+import uuid
 from pathlib import Path
 
 import cv2
@@ -167,15 +172,64 @@ def read_transforms_json(path: str | Path) -> tuple[np.ndarray, np.ndarray, int,
     return c2w, K, int(cameras["w"]), int(cameras["h"])
 
 
+class RunFolderError(ValueError):
+    """A run folder cannot be written where it was asked for; the message names the folder and the fix."""
+
+
+MANIFEST = "manifest.json"
+
+
+def file_sha256(path: Path) -> str:
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        while block := f.read(1 << 20):
+            h.update(block)
+    return h.hexdigest()
+
+
+def run_folder_damage(root: str | Path, key: str | None = None) -> str | None:
+    """What is wrong with a run folder ("manifest.json: ...", "<file>: ..."), or None when its manifest (naming
+    `key` when given) lists files that are all there with the SHA-256 it records."""
+    root = Path(root)
+    try:
+        manifest = json.loads((root / MANIFEST).read_text())
+        sums = manifest["sha256"]
+    except (OSError, ValueError, KeyError, TypeError):
+        return f"{MANIFEST}: missing, unreadable or of an older layout"
+    if key is not None and manifest.get("key") != key:
+        return f"{MANIFEST}: of another export ({manifest.get('key')})"
+    for name in manifest.get("files", []):
+        if not (root / name).is_file():
+            return f"{name}: missing"
+        if file_sha256(root / name) != sums.get(name):
+            return f"{name}: its contents differ from what was written"
+    return None
+
+
 def write_run_folder(root: str | Path, key: str, gaussians: Gaussians, video: np.ndarray, fps: int, views: np.ndarray,
                      registration: Registration, depth: np.ndarray, depth_previews: int) -> list[str]:
     """Write a lift's run folder (the module docstring's files) from its Gaussians, video frames [F, H, W, 3] uint8,
-    views [V, H, W, 3] uint8, registration and calibrated depth [V, H, W]; `manifest.json`, naming `key` and every
-    file, comes last, so a folder without it (or with another key) is incomplete. Return the files written."""
+    views [V, H, W, 3] uint8, registration and calibrated depth [V, H, W]; return the files written. The folder is
+    written under a staging name of its own beside `root` and swapped in whole (`_swap_in`), its `manifest.json`
+    (written last) naming `key`, every file and each one's SHA-256: a reader never finds files of two exports in
+    one folder. A `root` that holds files but no manifest is no run folder and is refused, never replaced."""
     root = Path(root)
+    if root.is_dir() and any(root.iterdir()) and not (root / MANIFEST).is_file():
+        raise RunFolderError(f"{root} holds files but is no run folder (it has no {MANIFEST}); give --out an empty "
+                             "or new folder, or a run folder to replace")
+    staging = root.parent / f".{root.name}.writing-{uuid.uuid4().hex}"
+    try:
+        _write_files(staging, key, gaussians, video, fps, views, registration, depth, depth_previews)
+        _swap_in(staging, root)
+    finally:
+        shutil.rmtree(staging, ignore_errors=True)
+    return json.loads((root / MANIFEST).read_text())["files"]
+
+
+def _write_files(root: Path, key: str, gaussians: Gaussians, video: np.ndarray, fps: int, views: np.ndarray,
+                 registration: Registration, depth: np.ndarray, depth_previews: int) -> None:
     for sub in ("frames", "depth", "sparse/0"):
         (root / sub).mkdir(parents=True, exist_ok=True)
-    (root / "manifest.json").unlink(missing_ok=True)
     save_ply(gaussians, root / "gaussians.ply")
     save_splat(gaussians, root / "gaussians.splat")
     write_video(root / "video.mp4", video, fps)
@@ -195,8 +249,28 @@ def write_run_folder(root: str | Path, key: str, gaussians: Gaussians, video: np
             write_png(root / previews[-1], depth_preview(depth[v]))
     files = ["gaussians.ply", "gaussians.splat", "video.mp4", "transforms.json", "points.ply",
              "sparse/0/cameras.txt", "sparse/0/images.txt", "sparse/0/points3D.txt", *names, *previews]
-    (root / "manifest.json").write_text(json.dumps({"key": key, "files": files}, indent=1))
-    return files
+    sums = {name: file_sha256(root / name) for name in files}
+    (root / MANIFEST).write_text(json.dumps({"key": key, "files": files, "sha256": sums}, indent=1))
+
+
+def _swap_in(staging: Path, root: Path, attempts: int = 20) -> None:
+    """Put the folder `staging` at `root`: the folder there (if any) is renamed aside and removed once the new one
+    is in place; another writer swapping in at the same moment makes this one try again."""
+    for _ in range(attempts):
+        aside = root.parent / f".{root.name}.replaced-{uuid.uuid4().hex}"
+        try:
+            os.rename(root, aside)
+        except FileNotFoundError:
+            aside = None
+        try:
+            os.rename(staging, root)
+            return
+        except OSError:             # another writer's folder arrived at `root` in between
+            continue
+        finally:
+            if aside is not None:
+                shutil.rmtree(aside, ignore_errors=True)
+    raise RunFolderError(f"{root}: other writers kept replacing the run folder; run the command again")
 
 
 def render_run(run: str | Path, config: LiftConfig, frames: int, width: int | None, sweep: float, fps: int,

@@ -5,14 +5,13 @@ nerfstudio transforms.json, the registered point cloud, depth previews). The exp
 
 from __future__ import annotations
 
-import json
 from pathlib import Path
 
 from prefect import get_run_logger, task
 
 from lift_core import pipeline
 from lift_core.config import LiftConfig
-from lift_core.export import write_run_folder
+from lift_core.export import run_folder_damage, write_run_folder
 from lift_core.trajectory import Plan
 from tasks.accelerator import rasterizer_ready
 from tasks.progress import ProgressBar
@@ -42,13 +41,9 @@ def render_video(ws: Workspace, image: StageRef, gaussians: StageRef, registrati
 
 
 def export_ready(inputs: dict, key: str, stage: str) -> bool:
-    """The export of `key` is in place: its manifest names the key and every file it lists exists."""
-    out = Path(inputs["out"])
-    try:
-        manifest = json.loads((out / "manifest.json").read_text())
-    except (OSError, ValueError):
-        return False
-    return manifest.get("key") == key and all((out / f).is_file() for f in manifest.get("files", []))
+    """The export of `key` is in place: its manifest names the key, and every file it lists is there with the
+    SHA-256 it records (`run_folder_damage`)."""
+    return run_folder_damage(inputs["out"], key) is None
 
 
 EXPORT = StageCache(stage="export", version="2", ready=export_ready, output=None,

@@ -123,6 +123,37 @@ def test_render_and_export_of_a_damaged_run_folder_name_the_file_and_the_command
         assert "gaussians.ply: truncated" in err and "`lift3d lift` of coffee.png with config tiny" in err, err
 
 
+def test_a_changed_byte_in_a_run_folder_is_found_and_the_next_lift_writes_the_folder_anew(first, photo, tmp_path,
+                                                                                          capsys):
+    """The manifest's SHA-256 of every file: one byte changed in a frame (same name, same size) is named by `lift3d
+    workspace verify` and makes the export stale, so the next lift writes the folder again; an --out that holds
+    files but is no run folder is refused and keeps them."""
+    from flows.cli import main
+
+    ws = tmp_path / "ws"
+    shutil.copytree(first["ws"], ws)
+    shutil.rmtree(ws / "runs", ignore_errors=True)
+    run = Path(run_lift(photo, ws, None).result()["out"])
+    frame = run / "frames" / "0003.png"
+    raw = bytearray(frame.read_bytes())
+    raw[-20] ^= 0xFF
+    frame.write_bytes(bytes(raw))
+    assert main(["workspace", "verify", str(ws), "--json"]) == 1
+    found = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+    assert [(d["stage"], d["reason"]) for d in found["damaged"]] == \
+        [("run folder", "frames/0003.png: its contents differ from what was written")]
+    states = stage_states(run_lift(photo, ws, None).result())
+    assert states["export"] == "Completed" and states["training"] == "Cached"
+    assert main(["workspace", "verify", str(ws), "--json"]) == 0
+    capsys.readouterr()
+    mine = tmp_path / "mine"
+    mine.mkdir()
+    (mine / "notes.txt").write_text("keep me")
+    state = run_lift(photo, ws, mine)
+    assert state.is_failed() and "holds files but is no run folder" in state.message
+    assert sorted(p.name for p in mine.iterdir()) == ["notes.txt"]
+
+
 def test_rerun_reports_every_stage_cached_and_rewrites_no_stored_array(first, photo):
     # How much faster a cached re-run is, is a timing: measured and written in README, not asserted here.
     def stored():
@@ -297,18 +328,24 @@ def test_damaged_depth_and_gaussians_recompute_from_calibration_on(first, photo,
 
 
 def test_one_image_lifted_twice_at_once_into_one_workspace_gives_a_lone_runs_arrays(first, photo, tmp_path):
-    """Two lifts of the same image at once write the same stage keys: each publishes whole, the second keeps the
-    first's group, and both runs end with the Gaussians of the lone run (the `first` fixture)."""
+    """Two lifts of the same image and config at once write the same stage keys and the same default run folder:
+    each group publishes whole, the second keeps the first's group, both runs end with the Gaussians of the lone run
+    (the `first` fixture), and the one run folder holds one export's files, each with its manifest's SHA-256."""
+    from lift_core.export import run_folder_damage
     from lift_core.splatting.gaussians import load_ply
 
-    states = lifts_at_once({name: (photo, tmp_path / "ws", tmp_path / name) for name in ("a", "b")})
+    states = lifts_at_once({name: (photo, tmp_path / "ws", None) for name in ("a", "b")})
     assert all(state.is_completed() for state in states.values()), {n: s.message for n, s in states.items()}
-    lone = load_ply(first["out"] / "gaussians.ply")
+    (run,) = list((tmp_path / "ws" / "runs").iterdir())
     for name in ("a", "b"):
+        assert Path(states[name].result()["out"]) == run
         assert {k: v for k, v in states[name].result()["keys"].items() if k != "export"} == \
             {k: v for k, v in first["report"]["keys"].items() if k != "export"}       # export keys name the folder
-        assert torch.allclose(load_ply(tmp_path / name / "gaussians.ply").means, lone.means, atol=1e-5)
+    assert run_folder_damage(run) is None
+    assert torch.allclose(load_ply(run / "gaussians.ply").means, load_ply(first["out"] / "gaussians.ply").means,
+                          atol=1e-5)
     assert not list((tmp_path / "ws" / "store.zarr").rglob(".*.writing-*"))       # every staging folder published
+    assert not [p.name for p in (tmp_path / "ws" / "runs").iterdir() if p.name.startswith(".")]
 
 
 def test_a_failed_stage_keeps_the_earlier_stages_for_the_next_run(first, photo, monkeypatch):

@@ -108,7 +108,8 @@ def cmd_compare(args) -> int:
 
 
 def cmd_workspace_verify(args) -> int:
-    """List the workspace's damaged groups (exit 1 when there are any and --repair was not given)."""
+    """List the workspace's damaged groups and run folders (exit 1 when there are any and --repair was not
+    given)."""
     from tasks.workspace import Workspace, verify
 
     if not (Path(args.workspace) / "store.zarr").is_dir():
@@ -117,8 +118,9 @@ def cmd_workspace_verify(args) -> int:
     if args.json:
         emit(result, True)
     else:
-        print(f"{result['groups']} groups checked, {len(result['damaged'])} damaged"
-              + (" and removed: the next run recomputes them" if result["repaired"] else ""))
+        print(f"{result['groups']} groups and {result['runs']} run folders checked, {len(result['damaged'])} damaged"
+              + (" and removed: the next run recomputes them" if result["repaired"] else "")
+              + (f"; {len(result['swept'])} leftover staging folders removed" if result["swept"] else ""))
         for d in result["damaged"]:
             print(f"  {d['group']}: {d['reason']}")
     return 1 if result["damaged"] and not args.repair else 0
