@@ -9,7 +9,8 @@ finished); a failing or crashing lift ends its child, not the app. The children 
 workspace's cached stages. One lift runs at a time (Gradio's queue, concurrency 1: one accelerator); the requests
 behind it wait in the queue and see their place in it.
 
-Safe by default: the app listens on 127.0.0.1, makes no share link and sends Gradio no analytics. An upload is read
+Safe by default: the app listens on 127.0.0.1, makes no share link and sends Gradio no analytics; another address
+needs `--auth USER:PASSWORD`, which the page asks for. An upload is read
 as `lift3d lift` reads its image (decodable 8-bit RGB, within the preset's size limits) before anything runs, and
 every file the app writes (Gradio's uploads included) is inside `<workspace>/app/`.
 """
@@ -352,8 +353,9 @@ def build_page(app: App):
     return page
 
 
-def serve(host: str, port: int, workspace: Path) -> None:
-    """Serve the page at http://host:port until SIGINT or SIGTERM (which also stops a running lift)."""
+def serve(host: str, port: int, workspace: Path, auth: tuple[str, str] | None = None) -> None:
+    """Serve the page at http://host:port until SIGINT or SIGTERM (which also stops a running lift); with `auth`
+    (user, password) the page asks for them first (`lift3d app` requires it beyond a loopback address)."""
     from flows.cli.server import temporary_server
 
     app_files = workspace / "app"
@@ -367,7 +369,7 @@ def serve(host: str, port: int, workspace: Path) -> None:
         page = build_page(app)
         server.ready()                     # the children inherit PREFECT_API_URL: one server for every lift
         page.queue(default_concurrency_limit=1)
-        page.launch(server_name=host, server_port=port, share=False, prevent_thread_lock=True, quiet=True,
+        page.launch(server_name=host, server_port=port, share=False, prevent_thread_lock=True, quiet=True, auth=auth,
                     max_file_size=MAX_UPLOAD, allowed_paths=[str(workspace / "runs"), str(app_files)],
                     ssr_mode=False, footer_links=[])
         for signum in (signal.SIGINT, signal.SIGTERM):

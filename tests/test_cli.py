@@ -167,3 +167,25 @@ def test_evaluate_refuses_bad_arguments_before_starting(tmp_path, capsys, monkey
         assert main(["evaluate", *args, "--out", str(tmp_path / "o")]) == 2, args
         assert message in capsys.readouterr().err, args
     assert not (tmp_path / "o").exists()
+
+
+def test_the_app_beyond_this_machine_needs_auth(tmp_path, monkeypatch, capsys):
+    """`lift3d app --host 0.0.0.0` runs lifts for, and serves files to, whoever reaches the page: refused without
+    --auth; with it (USER:PASSWORD or @FILE) the page is served asking for them; a loopback host needs none."""
+    import socket
+
+    import flows.app
+
+    served = []
+    monkeypatch.setattr(flows.app, "serve", lambda host, port, workspace, auth: served.append((host, auth)))
+    with socket.socket() as probe:
+        probe.bind(("127.0.0.1", 0))
+        port = str(probe.getsockname()[1])
+    assert main(["app", "--host", "0.0.0.0", "--port", port, "--workspace", str(tmp_path)]) == 2
+    assert "--host 0.0.0.0 serves the page beyond this machine" in capsys.readouterr().err and served == []
+    assert main(["app", "--host", "0.0.0.0", "--port", port, "--auth", "nopassword"]) == 2
+    assert "expected USER:PASSWORD" in capsys.readouterr().err
+    (tmp_path / "auth").write_text("ana:s3cret\n")
+    assert main(["app", "--host", "0.0.0.0", "--port", port, "--auth", f"@{tmp_path / 'auth'}"]) == 0
+    assert main(["app", "--host", "127.0.0.1", "--port", port]) == 0
+    assert served == [("0.0.0.0", ("ana", "s3cret")), ("127.0.0.1", None)]
