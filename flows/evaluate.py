@@ -2,16 +2,18 @@
 
 - `evaluate_scene`: one dataset scene -> choose and store the views -> lift the input view (the `lift` flow), or
   read another method's Gaussians (`options.gaussians`), or build a reference method (`options.baseline`) -> align,
-  refine the ground-truth poses, score -> one row (also written to <out>/scenes/<scene>/<method>/row.json); every
-  run leaves the prepared input view for other methods to lift (<out>/inputs/<scene>.png and .json) and a lift its
-  Gaussians in the layout other methods are scored from (<out>/gaussians/<scene>.ply and .json);
+  refine the ground-truth poses, score -> one row (also written to <out>/scenes/<scene>/<method>-<experiment>/row.json,
+  `experiment` being the identity of every setting, the method and its files, and the code, one for every scene:
+  tasks.evaluation.scene_experiment); every run leaves the prepared input view for other methods to lift
+  (<out>/inputs/<experiment>/<scene>.png and .json) and a lift its Gaussians in the layout other methods are scored
+  from (<out>/gaussians/<experiment>/<scene>.ply and .json);
   also the `evaluate-scene` deployment, one run per scene when a benchmark fans out to a work pool;
 - `benchmark`: a dataset root and a scene list -> the `benchmark-scenes` subflow, one `scene-result` task per scene
   and method (the reference methods too with `baselines`; in this process `workers` at a time, on a Dask cluster, or
   each as an `evaluate-scene` deployment run), each cached as a whole (an interrupted benchmark runs only the scenes
   it had not finished), a failed scene recorded as a row with its error while the others go on -> results.parquet,
-  summary.md, summary.html (each row with its input, ground-truth view and render side by side, from
-  <out>/scenes/<scene>/<method>/comparison.png) and Prefect table and markdown artifacts.
+  summary.md, summary.html (each row with its input, ground-truth view and render side by side, from its scene
+  folder's comparison.png) and Prefect table and markdown artifacts.
 """
 
 # No `from __future__ import annotations`: a flow shipped to a Dask worker is pickled by value, and Prefect
@@ -45,7 +47,7 @@ from lift_core import pipeline
 from lift_core.config import LiftConfig, settings_digest, with_overrides
 from lift_core.evaluation.datasets import DatasetError, not_scenes, read_scene, scene_folders
 from lift_core.evaluation.methods import BASELINES, camera_json
-from lift_core.evaluation.results import summarize, to_html, to_markdown, write_parquet
+from lift_core.evaluation.results import scene_dir, summarize, to_html, to_markdown, write_parquet
 from lift_core.store import replaced_whole
 from tasks.accelerator import cpu_threads, scene_threads
 from tasks.evaluation import (
@@ -53,6 +55,7 @@ from tasks.evaluation import (
     method_source,
     prepare_views,
     read_views,
+    scene_experiment,
     score_method,
     score_scene,
     write_comparison,
@@ -61,7 +64,7 @@ from tasks.evaluation import (
 )
 from tasks.progress import StopRequested, check_stop, run_stoppable
 from tasks.stages import PERSIST, in_workspace
-from tasks.workspace import StageRef, Workspace, digest
+from tasks.workspace import StageRef, Workspace, code_identity, digest
 
 MAX_LOCAL_WORKERS = 16        # scenes at once in this process
 MAX_WORKERS = 64              # deployment runs in flight at once (each waited on by one thread here)
@@ -69,7 +72,7 @@ STOP_CHECK_SECONDS = 1.0      # how long a wait on a scene goes before it looks 
 STATE_CHECK_SECONDS = 60.0    # how often a wait on a deployment run reads its state, in case an event was missed
 MAX_CHILD_ATTEMPTS = 100     # deployment runs for one scene (and results folder) before the benchmark gives up
 STOP_WAIT_SECONDS = 30.0      # how long a stopped benchmark waits for each running scene to reach its next step
-COMPARISON = "comparison.png"     # per scene and method, in <out>/scenes/<scene>/<method>/: input | truth | render
+COMPARISON = "comparison.png"     # per scene and experiment, in its scene_dir: input | truth | render
 OWN_METHOD = "lift3d"             # the method name of the project's own lifts
 
 
@@ -97,11 +100,6 @@ class EvaluateOptions(RunOptions):
 
 def results_dir(options: EvaluateOptions, ws: Workspace) -> Path:
     return Path(options.out).expanduser().resolve() if options.out else Path(ws.root) / "benchmarks"
-
-
-def scene_folder(out: Path, scene: str, method: str) -> Path:
-    """Where a scene's row.json, comparison.png (and a lift's run folder, lift/) of one method go."""
-    return out / "scenes" / scene / method
 
 
 def _versions() -> dict:
@@ -145,12 +143,16 @@ def _evaluate_on_threads(dataset: str, folder: str, options: EvaluateOptions) ->
     scene = read_scene(dataset, folder, min_width=config.input.width)
     views = in_workspace(prepare_views, ws)(ws, dataset, str(Path(folder).resolve()), scene.digest(), config)
     method = options.method_name()
-    scene_out = scene_folder(results_dir(options, ws), scene.name, method)
-    _share_input(ws, views, results_dir(options, ws) / "inputs", scene.name, config)
+    source = {"baseline": options.baseline} if options.baseline else \
+        method_source(options.gaussians, scene.name) if options.gaussians else None
+    experiment = scene_experiment(ws, config, method, options.gaussians)
+    out = results_dir(options, ws)
+    scene_out = scene_dir(out, scene.name, method, experiment)
+    _share_input(ws, views, out / "inputs" / experiment, scene.name, config)
     head = {"dataset": dataset, "scene": scene.name, "method": method, **_config_columns(config, options),
-            "status": "ok", "error": None, "worker": _worker(), "threads": options.threads}
-    if options.baseline or options.gaussians:
-        source = {"baseline": options.baseline} if options.baseline else method_source(options.gaussians, scene.name)
+            "experiment": experiment, "code": code_identity(), "status": "ok", "error": None, "worker": _worker(),
+            "threads": options.threads}
+    if source is not None:
         scored = time.perf_counter()
         scores = in_workspace(score_method, ws)(ws, views, source, config)
         write_method_comparison(ws, views, source, scores, config, scene_out / COMPARISON)
@@ -173,7 +175,7 @@ def _evaluate_on_threads(dataset: str, folder: str, options: EvaluateOptions) ->
     lifted_config = with_overrides(config, focal)
     scores = in_workspace(score_scene, ws)(ws, views, gaussians, lifted_config)
     write_comparison(ws, views, gaussians, scores, config, scene_out / COMPARISON)
-    _share_gaussians(Path(report["out"]) / "gaussians.ply", results_dir(options, ws) / "gaussians", scene.name,
+    _share_gaussians(Path(report["out"]) / "gaussians.ply", out / "gaussians" / experiment, scene.name,
                      camera_json(pipeline.input_K(lifted_config), config.input.width, config.input.height,
                                  config.training.background))
     backends = report["backends"]
@@ -227,7 +229,9 @@ def scene_result(ws: Workspace, kind: str, folder: str, scene_digest: str, confi
     eager transaction around the flow commits each stage's record as the stage finishes, so a crash mid-scene loses
     only the stage that was running."""
     if scene_deployment:
-        return _scene_run(scene_deployment, kind, folder, options, SCENE.key(locals()))
+        key = SCENE.key(locals())
+        return _scene_run(scene_deployment, kind, folder, options, key,
+                          scene_experiment(ws, config, options.method_name(), options.gaussians))
     with transaction(commit_mode=CommitMode.EAGER):
         return evaluate_scene(kind, folder, options)
 
@@ -246,11 +250,11 @@ def child_run(deployment: str, parameters: dict, key: str, row: Path):
     raise RuntimeError(f"{deployment}: {MAX_CHILD_ATTEMPTS} runs for one scene ended without completing ({key})")
 
 
-def _scene_run(deployment: str, kind: str, folder: str, options: EvaluateOptions, key: str) -> dict:
+def _scene_run(deployment: str, kind: str, folder: str, options: EvaluateOptions, key: str, experiment: str) -> dict:
     """Run `evaluate_scene` as a run of `deployment` (idempotent per scene key and results folder: `child_run`), wait
     for it on the server's events, and read the row it wrote to <out>/scenes/<scene>/<method>/row.json (the results
     folder is on a path the pool's workers share). A stop request cancels the child run."""
-    row = scene_folder(Path(options.out), Path(folder).name, options.method_name()) / "row.json"
+    row = scene_dir(options.out, Path(folder).name, options.method_name(), experiment) / "row.json"
     child = child_run(deployment, {"dataset": kind, "folder": folder, "options": options.model_dump(mode="json")},
                       f"{key}-{digest(str(Path(options.out).resolve()))}", row)
     future = PrefectFlowRunFuture(child.id)
@@ -282,7 +286,8 @@ def _config_columns(config: LiftConfig, options: EvaluateOptions) -> dict:
 def failed_row(dataset: str, scene: str, method: str, config: LiftConfig, options: EvaluateOptions,
                error: str) -> dict:
     return {"dataset": dataset, "scene": scene, "method": method, **_config_columns(config, options),
-            "status": "failed", "error": error, "state": "Failed", "worker": None, **_versions()}
+            "experiment": None, "code": code_identity(), "status": "failed", "error": error, "state": "Failed",
+            "worker": None, **_versions()}
 
 
 @flow(name="benchmark", log_prints=True)
@@ -354,8 +359,8 @@ def _benchmark(dataset: str, root: str, scenes: list[str] | None, options: Evalu
     summary["parquet_rows"] = write_parquet(rows, out / "results.parquet")
     markdown = to_markdown(rows, summary)
     (out / "summary.md").write_text(markdown)
-    pictures = {(r["scene"], r["method"]): path.read_bytes() for r in rows
-                if (path := scene_folder(out, r["scene"], r["method"]) / COMPARISON).is_file() and r["status"] == "ok"}
+    pictures = {(r["scene"], r["method"], r["experiment"]): path.read_bytes() for r in rows if r["status"] == "ok"
+                and (path := scene_dir(out, r["scene"], r["method"], r["experiment"]) / COMPARISON).is_file()}
     (out / "summary.html").write_text(to_html(rows, summary, pictures))
     columns = ("dataset", "scene", "method", "config", "status", "state", "worker", "psnr", "ssim", "lpips",
                "psnr_before", "error")

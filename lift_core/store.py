@@ -127,7 +127,10 @@ class Store:
 
     def __init__(self, root: str | Path):
         self.root = str(root)
-        self._group = zarr.open_group(self.root, mode="a")
+        try:
+            self._group = zarr.open_group(self.root, mode="a")
+        except zarr.errors.ContainsGroupError:     # another thread or process created the store at this moment
+            self._group = zarr.open_group(self.root, mode="a")
 
     @staticmethod
     def image_group(digest: str) -> str:

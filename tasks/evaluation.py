@@ -23,12 +23,13 @@ from lift_core import pipeline
 from lift_core.config import LiftConfig
 from lift_core.evaluation import methods, protocol
 from lift_core.evaluation.datasets import read_scene
+from lift_core.evaluation.results import scene_dir
 from lift_core.images import write_png
 from lift_core.store import replaced_whole
 from tasks.accelerator import rasterizer_ready
 from tasks.progress import ProgressBar
 from tasks.stages import INPUT_SIZE, PERSIST, read_gaussians
-from tasks.workspace import ALL_SETTINGS, StageCache, StageRef, Workspace
+from tasks.workspace import ALL_SETTINGS, StageCache, StageRef, Workspace, experiment_identity
 
 
 def views_group(scene_digest: str, key: str) -> str:
@@ -48,12 +49,19 @@ def _always_ready(inputs: dict, key: str, stage: str) -> bool:
     return True       # the output is the JSON result record itself
 
 
+def scene_experiment(ws: Workspace, config: LiftConfig, method: str, gaussians: str | None) -> str:
+    """The experiment a benchmark's rows belong to, one for all its scenes: every setting, the method (its name, and
+    for another method's Gaussians the digest of their folder's content) and the code (experiment_identity)."""
+    return experiment_identity(ws, config, {"method": method, "files": ws.path_digest(gaussians) if gaussians else None})
+
+
 def _row_written(inputs: dict, key: str, stage: str) -> bool:
-    """A scene's row is served from the cache only into a results folder that holds its files (row.json, the
-    comparison picture): a cached scene evaluated into another --out runs again, from its cached stages, to write
-    them there."""
+    """A scene's row is served from the cache only into a results folder that holds its experiment's files (row.json,
+    the comparison picture, in `scene_dir`): a cached scene evaluated into another --out runs again, from its cached
+    stages, to write them there."""
     options = inputs["options"]
-    folder = Path(options.out) / "scenes" / Path(inputs["folder"]).name / inputs["method"]["name"]
+    experiment = scene_experiment(inputs["ws"], inputs["config"], options.method_name(), options.gaussians)
+    folder = scene_dir(options.out, Path(inputs["folder"]).name, options.method_name(), experiment)
     return (folder / "row.json").is_file()
 
 

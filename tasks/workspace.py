@@ -358,8 +358,11 @@ class StageCache(CachePolicy):
 
 def input_contents(ws: Workspace, inputs: dict) -> dict[str, str | None]:
     """{group: `Store.contents`} of every stage reference among a task's parameters that has a group."""
+    refs = [ref for ref in input_refs(inputs) if ref.group]
+    if not refs:
+        return {}
     store = ws.store()
-    return {ref.group: store.contents(ref.group) for ref in input_refs(inputs) if ref.group}
+    return {ref.group: store.contents(ref.group) for ref in refs}
 
 
 def verify(ws: Workspace, repair: bool = False) -> dict:

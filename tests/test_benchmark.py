@@ -74,7 +74,7 @@ def test_sigterm_mid_scene_stops_the_benchmark_and_the_rerun_runs_only_the_unfin
     assert "SIGTERM received" in errors.read_text()
     rows = pq.read_table(out / "results.parquet").to_pylist()
     assert [(r["scene"], r["status"]) for r in rows] == [("scene0", "ok")]
-    assert not (out / "scenes" / "scene1" / "lift3d" / "row.json").exists()        # stopped, not failed
+    assert not list((out / "scenes").glob("scene1/lift3d-*/row.json"))             # stopped, not failed
     assert_none_left(home)
 
     # The re-run also meets a third scene with a missing image (a failed row naming the file, exit code 1) and a
@@ -103,5 +103,6 @@ def test_sigterm_mid_scene_stops_the_benchmark_and_the_rerun_runs_only_the_unfin
     assert "| synthetic | lift3d | 3 |" in (out / "summary.md").read_text()      # scenes counted, failed ones too
     page = (out / "summary.html").read_text()          # each scene's input | ground truth | render, embedded
     assert page.count('src="data:image/png;base64,') == 2
-    comparison = cv2.imread(str(out / "scenes" / "scene1" / "lift3d" / "comparison.png"))
+    ok = next(r for r in rows if r["scene"] == "scene1")
+    comparison = cv2.imread(str(out / "scenes" / "scene1" / f"lift3d-{ok['experiment']}" / "comparison.png"))
     assert comparison.shape == (48, 3 * 64, 3) and comparison[:, 128:].std() > 5      # a rendered third, not blank

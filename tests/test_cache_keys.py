@@ -103,7 +103,7 @@ def recorded(tmp_path_factory) -> tuple[dict[str, set[str]], LiftConfig]:
     with ReadRecorder() as recorder:
         row = evaluate_scene("synthetic", str(folder), options)
         ours = evaluate_scene("synthetic", str(folder), options.model_copy(update={
-            "gaussians": str(root / "out" / "gaussians")}))
+            "gaussians": str(root / "out" / "gaussians" / row["experiment"])}))
         plane = evaluate_scene("synthetic", str(folder), options.model_copy(update={"baseline": "plane"}))
     assert row["status"] == ours["status"] == plane["status"] == "ok"
     return dict(recorder.reads), options.resolve()

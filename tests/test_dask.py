@@ -91,14 +91,16 @@ def test_scenes_run_on_the_cluster_and_a_killed_worker_leaves_only_its_unfinishe
     killed = next(r for r in rows if r["status"] == "failed")
     assert killed["scene"] == "scene2" and "KilledWorker" in killed["error"]
     assert all(r["state"] == "Cached" for r in rows if r["scene"] != "scene2")
-    assert not (out / "scenes" / "scene2" / "lift3d" / "row.json").exists()
+    assert not list((out / "scenes").glob("scene2/lift3d-*/row.json"))
 
     finished = records(ws)            # what the killed worker had committed
     code, rows, summary = finish(evaluate(data, ws, out, child_env, address))
     assert code == 0 and summary["failed"] == 0 and summary["scenes"] == 3
     assert [r["state"] for r in sorted(rows, key=lambda r: r["scene"])] == ["Cached"] * 2 + ["Completed"]
     assert_same_scores(rows, local_rows)          # the resumed scene scores as a run that was never killed
-    report = json.loads((out / "scenes" / "scene2" / "lift3d" / "lift" / "report.json").read_text())
+    resumed = next(r for r in rows if r["scene"] == "scene2")
+    report = json.loads((out / "scenes" / "scene2" / f"lift3d-{resumed['experiment']}" / "lift" / "report.json")
+                        .read_text())
     states = {row["stage"]: row["state"] for row in report["stages"]}
     expected = {STAGE_OF_KEY[name]: "Cached" if key in finished else "Completed"
                 for name, key in report["keys"].items()}

@@ -37,7 +37,8 @@ def test_a_lifts_gaussians_score_the_same_through_gaussians_and_compare_shows_ev
     again = benchmark(root, ws, tmp_path / "again", scenes=["scene0", "scene1"])["rows"]
     assert [r["psnr"] for r in again] == [r["psnr"] for r in lifted[:2]]
     for i in range(2):
-        assert (tmp_path / "again" / "scenes" / f"scene{i}" / "lift3d" / "comparison.png").is_file()
+        assert (tmp_path / "again" / "scenes" / f"scene{i}" / f"lift3d-{again[i]['experiment']}" /
+                "comparison.png").is_file()
     assert (tmp_path / "again" / "summary.html").read_text().count('src="data:image/png;base64,') == 2
     # Another experiment (the same preset, another override) into the same folder keeps both sets of rows.
     result, error = run_benchmark("synthetic", str(root), ["scene0"], EvaluateOptions(
@@ -47,7 +48,9 @@ def test_a_lifts_gaussians_score_the_same_through_gaussians_and_compare_shows_ev
     assert len({r["config_digest"] for r in kept}) == 2 and {r["config"] for r in kept} == {CONFIG}
     assert sum("evaluation.refine_iterations=2" in r["overrides"] for r in kept) == 1
     # Two at a time: each scores on half the cores, its refinement's kernels launched beside the other's.
-    ours = benchmark(root, ws, tmp_path / "ours", baselines=True, workers=2, gaussians=str(out / "gaussians"),
+    (experiment,) = {r["experiment"] for r in lifted}          # one experiment: its Gaussians' folder
+    gaussians = out / "gaussians" / experiment
+    ours = benchmark(root, ws, tmp_path / "ours", baselines=True, workers=2, gaussians=str(gaussians),
                      method="ours")
     rows = {(r["scene"], r["method"]): r for r in ours["rows"]}
     assert {r["threads"] for r in ours["rows"]} == {max(1, machine_cores() // 2)}
@@ -66,10 +69,12 @@ def test_a_lifts_gaussians_score_the_same_through_gaussians_and_compare_shows_ev
     assert gain["scenes"] == 3 and gain["psnr"] == pytest.approx(expected, abs=1e-3)
     assert all(rows[(f"scene{i}", "input-copy")]["psnr"] == rows[(f"scene{i}", "input-copy")]["psnr_before"]
                for i in range(3))
-    assert (tmp_path / "ours" / "scenes" / "scene1" / "plane" / "comparison.png").is_file()
-    # What another method lifts: the prepared input view and its camera, in the --gaussians layout.
-    image = cv2.imread(str(tmp_path / "ours" / "inputs" / "scene1.png"))
-    camera = read_camera(tmp_path / "ours" / "inputs" / "scene1.json", np.eye(3), 64, 48)
+    plane = rows[("scene1", "plane")]["experiment"]
+    assert (tmp_path / "ours" / "scenes" / "scene1" / f"plane-{plane}" / "comparison.png").is_file()
+    # What another method lifts: the prepared input view and its camera, in the --gaussians layout, per experiment.
+    inputs = tmp_path / "ours" / "inputs" / rows[("scene1", "ours")]["experiment"]
+    image = cv2.imread(str(inputs / "scene1.png"))
+    camera = read_camera(inputs / "scene1.json", np.eye(3), 64, 48)
     assert image.shape == (48, 64, 3) and np.array_equal(camera.c2w, np.eye(4)) and camera.K[0, 0] > 0
     assert "| ours | 3 | 0 |" in (tmp_path / "ours" / "summary.md").read_text()
 
@@ -77,7 +82,7 @@ def test_a_lifts_gaussians_score_the_same_through_gaussians_and_compare_shows_ev
     partial = tmp_path / "partial"
     partial.mkdir()
     for name in ("scene0.ply", "scene0.json", "scene1.ply", "scene1.json"):
-        shutil.copy(out / "gaussians" / name, partial / name)
+        shutil.copy(gaussians / name, partial / name)
     benchmark(root, ws, tmp_path / "partial-out", scenes=["scene0", "scene1"], gaussians=str(partial))
     code = main(["compare", str(out), str(tmp_path / "ours"), str(tmp_path / "partial-out"), "--out",
                  str(tmp_path / "cmp"), "--json"])

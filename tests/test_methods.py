@@ -242,8 +242,9 @@ def test_evaluate_refuses_a_missing_gaussians_folder_and_a_reference_methods_nam
 
 
 def test_rows_of_two_experiments_stay_apart_and_concurrent_writers_lose_none(tmp_path):
-    """Rows with the same preset name and other overrides (another config digest) are another experiment; writers of
-    one results file at once each keep their rows."""
+    """Rows with the same preset name and other overrides (another config digest), or the same config run by other
+    code, are other experiments: kept apart and labelled by what differs; writers of one results file at once each
+    keep their rows."""
     import threading
 
     import pyarrow.parquet as pq
@@ -254,11 +255,17 @@ def test_rows_of_two_experiments_stay_apart_and_concurrent_writers_lose_none(tmp
     results.write_parquet([a], path)
     assert results.write_parquet([b], path) == 2
     labels = results.entries(pq.read_table(path).to_pylist())
-    assert sorted(labels.values()) == ["lift3d [tiny aaaa]", "lift3d [tiny bbbb]"]
+    assert sorted(labels.values()) == ["lift3d [tiny, no overrides]", "lift3d [tiny, training.seed=1]"]
+    before, after = ({**a, "experiment": f"e{code}", "code": f"0.1.0+{code * 40}"} for code in ("1", "2"))
+    other = tmp_path / "code.parquet"
+    results.write_parquet([before], other)
+    assert results.write_parquet([after], other) == 2            # one config before and after a code change
+    labels = results.entries(pq.read_table(other).to_pylist())
+    assert sorted(labels.values()) == ["lift3d [tiny, code 11111111]", "lift3d [tiny, code 22222222]"]
     writers = [threading.Thread(target=results.write_parquet, args=([{**row(f"t{i}", "m", 1.0), "config_digest": "c"}],
                                                                      path)) for i in range(8)]
     for w in writers:
         w.start()
     for w in writers:
         w.join()
-    assert len(pq.read_table(path)) == 10 and not list(tmp_path.glob(".*.tmp"))
+    assert len(pq.read_table(path)) == 10 and not list(tmp_path.glob(".*.tmp*"))

@@ -264,3 +264,26 @@ def test_an_image_that_cannot_be_written_is_an_error_naming_the_file(tmp_path, m
     monkeypatch.setattr(cv2, "imwrite", lambda *args: False)        # what OpenCV returns on a full disk
     with pytest.raises(OSError, match="full.png: the image could not be written"):
         write_png(tmp_path / "full.png", np.zeros((4, 6, 3), np.uint8))
+
+
+def test_threads_opening_a_new_store_at_once_all_open_it(tmp_path):
+    """A fresh workspace's first stages open its store from several threads at once: zarr's create-if-missing races
+    (ContainsGroupError for the losers); every opener gets the store."""
+    errors = []
+    barrier = threading.Barrier(8)
+
+    def open_it():
+        barrier.wait()
+        try:
+            Store(tmp_path / "ws.zarr")
+        except Exception as exc:          # noqa: BLE001 - any failure of an opener is the test's failure
+            errors.append(exc)
+
+    for _ in range(5):
+        shutil.rmtree(tmp_path / "ws.zarr", ignore_errors=True)
+        threads = [threading.Thread(target=open_it) for _ in range(8)]
+        for t in threads:
+            t.start()
+        for t in threads:
+            t.join()
+    assert errors == []

@@ -23,7 +23,6 @@ import pyarrow.parquet as pq
 
 from lift_core.store import replaced_whole
 
-ROW_KEY = ("dataset", "scene", "method", "config_digest")
 METRICS = ("psnr", "ssim", "lpips", "lpips_vgg", "l1", "psnr_before", "ssim_before", "lpips_before",
            "lpips_vgg_before", "l1_before")
 GAINS = ("psnr", "ssim", "lpips")       # gains over `plane`, each signed so that higher is better (LPIPS: plane - it)
@@ -35,9 +34,22 @@ def method_of(row: dict) -> str:
     return row.get("method") or DEFAULT_METHOD
 
 
+def experiment_of(row: dict) -> str:
+    """The experiment a row belongs to: its `experiment` identity (every setting, the method and its inputs, the
+    code: tasks.workspace.experiment_identity), or for rows written before rows carried one, its config digest."""
+    return row.get("experiment") or row.get("config_digest") or row.get("config")
+
+
+def scene_dir(out: str | Path, scene: str, method: str, experiment: str | None) -> Path:
+    """Where one experiment's files of one scene go in a results folder: `scenes/<scene>/<method>-<experiment>/`
+    (row.json, comparison.png, a lift's run folder `lift/`); `scenes/<scene>/<method>/` for rows without an
+    experiment (older results folders)."""
+    return Path(out) / "scenes" / scene / (f"{method}-{experiment}" if experiment else method)
+
+
 def _key(row: dict) -> tuple:
     """A row's identity: dataset, scene, method and the config's digest (its name for rows without one)."""
-    return row.get("dataset"), row.get("scene"), method_of(row), row.get("config_digest") or row.get("config")
+    return row.get("dataset"), row.get("scene"), method_of(row), experiment_of(row)
 
 
 @contextmanager
@@ -188,14 +200,14 @@ def _page(title: str, intro: str, table: str) -> str:
             f"<h1>{html.escape(title)}</h1><p>{intro}</p>{table}</body></html>")
 
 
-def to_html(rows: list[dict], summary: dict, pictures: dict[tuple[str, str], bytes]) -> str:
+def to_html(rows: list[dict], summary: dict, pictures: dict[tuple[str, str, str], bytes]) -> str:
     """The per-row table as one self-contained HTML page, each row with its comparison picture (PNG bytes by (scene,
-    method): input, ground truth and render side by side) embedded."""
+    method, experiment): input, ground truth and render side by side) embedded."""
     head = "".join(f"<th>{c}</th>" for c in ("dataset", "scene", "method", "config", "status", *TABLE_COLUMNS,
                                              "input | ground truth | render"))
     body = []
     for r in rows:
-        picture = pictures.get((r["scene"], method_of(r)))
+        picture = pictures.get((r["scene"], method_of(r), experiment_of(r)))
         image = _img(picture, f"{r['scene']}, {method_of(r)}: input, ground truth, render") if picture else ""
         body.append("<tr>" + "".join(f"<td>{html.escape(str(c))}</td>" for c in _table_row(r, 200))
                     + f"<td>{image}</td></tr>")
@@ -221,25 +233,41 @@ def read_results(folders: list[str | Path]) -> list[dict]:
 
 
 def _experiment(row: dict) -> tuple[str, str]:
-    return method_of(row), row.get("config_digest") or row["config"]
+    return method_of(row), experiment_of(row)
+
+
+def _what_differs(rows: list[dict]) -> dict[str, str]:
+    """For each experiment of one method, what tells it apart from the others: the config's name, then its
+    overrides, then its code, then its identity."""
+    first = {experiment_of(r): r for r in rows}
+    describe = [lambda r: r.get("config") or "", lambda r: " ".join(r.get("overrides") or []) or "no overrides",
+                lambda r: "code " + (r.get("code") or "?").rpartition("+")[2][:8], lambda r: experiment_of(r)[:8]]
+    parts = {e: [] for e in first}
+    for say in describe:
+        said = {e: say(r) for e, r in first.items()}
+        if len(set(said.values())) > 1 or not any(parts.values()):
+            for e in parts:
+                parts[e].append(said[e])
+        if len({" ".join(p) for p in parts.values()}) == len(parts):
+            break
+    return {e: ", ".join(p) for e, p in parts.items()}
 
 
 def entries(rows: list[dict]) -> dict[tuple[str, str], str]:
-    """A column label for each (method, config digest) of `rows`: the method's name; where one method was run with
-    several configs, with the config's name, or its digest where the names are the same."""
-    names = {_experiment(r): r["config"] for r in rows}
+    """A column label for each (method, experiment) of `rows`: the method's name; where one method was run as
+    several experiments, with what tells each apart (its preset, its overrides, its code)."""
     pairs = list(dict.fromkeys(_experiment(r) for r in rows))
     order = {m: i for i, m in enumerate(methods_of(rows))}
     pairs.sort(key=lambda p: order[p[0]])
     labels = {}
-    for m, d in pairs:
-        mine = [p for p in pairs if p[0] == m]
+    for m in dict.fromkeys(p[0] for p in pairs):
+        mine = [e for method, e in pairs if method == m]
         if len(mine) == 1:
-            labels[(m, d)] = m
-        elif len({names[p] for p in mine}) == len(mine):
-            labels[(m, d)] = f"{m} [{names[(m, d)]}]"
-        else:
-            labels[(m, d)] = f"{m} [{names[(m, d)]} {d[:8]}]"
+            labels[(m, mine[0])] = m
+            continue
+        differs = _what_differs([r for r in rows if method_of(r) == m])
+        for e in mine:
+            labels[(m, e)] = f"{m} [{differs[e]}]"
     return labels
 
 
@@ -262,14 +290,17 @@ def compare(rows: list[dict]) -> tuple[list[dict], dict]:
     common = [(d, s) for d, s in scenes if all(by.get((d, s, label), {}).get("status") == "ok"
                                                for label in labels.values())]
     summary = {"scenes": len(scenes), "entries": list(labels.values()), "common_scenes": len(common), "by_entry": {}}
-    for (method, config), label in labels.items():
-        mine = [r for r in rows if _experiment(r) == (method, config)]
+    for (method, experiment), label in labels.items():
+        mine = [r for r in rows if _experiment(r) == (method, experiment)]
+        same_run = [r for r in rows if (r.get("config_digest"), r.get("code")) ==
+                    (mine[0].get("config_digest"), mine[0].get("code"))]       # its reference methods' rows too
         summary["by_entry"][label] = {
-            "method": method, "config": mine[0]["config"], "config_digest": config,
+            "method": method, "config": mine[0]["config"], "config_digest": mine[0].get("config_digest"),
+            "experiment": experiment,
             "ok": sum(r["status"] == "ok" for r in mine),
             "failed": sum(r["status"] != "ok" for r in mine), "missing": len(scenes) - len(mine),
             "common": _means([by[(d, s, label)] for d, s in common]),
-            "gain_over_plane": gain_over_plane([r for r in rows if _experiment(r)[1] == config], method)}
+            "gain_over_plane": gain_over_plane(same_run, method)}
     return table, summary
 
 
@@ -334,7 +365,7 @@ def compare_html(table: list[dict], summary: dict, pictures: dict[tuple[str, str
 
 def write_compare(folders: list[str | Path], out: str | Path) -> dict:
     """Compare results folders: write <out>/comparison.md, comparison.html (with each row's comparison picture,
-    <results>/scenes/<scene>/<method>/comparison.png) and comparison.parquet (the merged rows, each with its
+    `scene_dir(...)/comparison.png`) and comparison.parquet (the merged rows, each with its
     "results" folder); return the summary with the files' paths."""
     rows = read_results(folders)
     if not rows:
@@ -343,7 +374,7 @@ def write_compare(folders: list[str | Path], out: str | Path) -> dict:
     labels = entries(rows)
     pictures = {}
     for r in rows:
-        path = Path(r["results"]) / "scenes" / r["scene"] / method_of(r) / "comparison.png"
+        path = scene_dir(r["results"], r["scene"], method_of(r), r.get("experiment")) / "comparison.png"
         if r["status"] == "ok" and path.is_file():
             pictures[(r["dataset"], r["scene"], labels[_experiment(r)])] = path.read_bytes()
     out = Path(out)
