@@ -252,8 +252,8 @@ def child_run(deployment: str, parameters: dict, key: str, row: Path):
 
 def _scene_run(deployment: str, kind: str, folder: str, options: EvaluateOptions, key: str, experiment: str) -> dict:
     """Run `evaluate_scene` as a run of `deployment` (idempotent per scene key and results folder: `child_run`), wait
-    for it on the server's events, and read the row it wrote to <out>/scenes/<scene>/<method>/row.json (the results
-    folder is on a path the pool's workers share). A stop request cancels the child run."""
+    for it on the server's events, and read the row it wrote to its scene folder's row.json (`scene_dir` of
+    `experiment`; the results folder is on a path the pool's workers share). A stop request cancels the child run."""
     row = scene_dir(options.out, Path(folder).name, options.method_name(), experiment) / "row.json"
     child = child_run(deployment, {"dataset": kind, "folder": folder, "options": options.model_dump(mode="json")},
                       f"{key}-{digest(str(Path(options.out).resolve()))}", row)

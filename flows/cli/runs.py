@@ -322,7 +322,8 @@ def add_parsers(sub) -> None:
                    "work pool, e.g. evaluate-scene/evaluate-scene (needs a Prefect server)")
     p.add_argument("--workspace", help="workspace folder (default: $LIFT3D_WORKSPACE or ~/.cache/lift3d)")
     p.add_argument("--out", required=True, help="results folder: results.parquet, summary.md, summary.html, "
-                   "scenes/<scene>/<method>/, gaussians/ (the lifts' Gaussians in the --gaussians layout)")
+                   "scenes/<scene>/<method>-<experiment>/, inputs/<experiment>/, gaussians/<experiment>/ (the lifts' "
+                   "Gaussians in the --gaussians layout)")
     p.add_argument("--gaussians", metavar="DIR", help="score another method's Gaussians instead of lifting: "
                    "DIR/<scene>.ply (a 3DGS PLY) and DIR/<scene>.json (its input camera; docs/evaluation.md)")
     p.add_argument("--method", help="the method's name in the results (default: lift3d, or the --gaussians folder's "
