@@ -21,6 +21,8 @@ DRIVER = textwrap.dedent("""
     import os, signal, sys, time
     from flows.cli.server import temporary_server
 
+    signal.signal(signal.SIGINT, signal.default_int_handler)   # a background job's parent leaves SIGINT ignored
+
     with temporary_server() as server:
         print(server.ready(), flush=True)
         sys.stdin.readline()                  # the test has seen the server: end now
