@@ -6,7 +6,6 @@ whole. `read_transforms_json` and `render_run` read a run folder back."""
 
 from __future__ import annotations
 
-import hashlib
 import json
 import os
 import shutil
@@ -25,6 +24,7 @@ from lift_core.evaluation.colmap import ColmapPoints, write_colmap_text
 from lift_core.images import write_png
 from lift_core.splatting.gaussians import Gaussians, load_ply, save_ply, save_splat
 from lift_core.splatting.render import View, render_view
+from lift_core.store import file_sha256
 from lift_core.trajectory import Plan, plan_trajectory
 
 
@@ -177,14 +177,6 @@ class RunFolderError(ValueError):
 
 
 MANIFEST = "manifest.json"
-
-
-def file_sha256(path: Path) -> str:
-    h = hashlib.sha256()
-    with open(path, "rb") as f:
-        while block := f.read(1 << 20):
-            h.update(block)
-    return h.hexdigest()
 
 
 def run_folder_damage(root: str | Path, key: str | None = None) -> str | None:

@@ -115,6 +115,15 @@ def _read_failure(exc: Exception) -> str:
     return f"{type(exc).__name__}: {text[:200]}"
 
 
+def file_sha256(path: str | Path) -> str:
+    """SHA-256 of a file's bytes, read a mebibyte at a time."""
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        while block := f.read(1 << 20):
+            h.update(block)
+    return h.hexdigest()
+
+
 def array_digest(array: np.ndarray) -> str:
     """SHA-256 of an array's dtype, shape and C-order bytes."""
     h = hashlib.sha256(f"{array.dtype.str}{array.shape}".encode())

@@ -46,7 +46,7 @@ from prefect.logging import get_logger
 from pydantic import BaseModel, ConfigDict
 
 from lift_core.config import LiftConfig, setting_kind, setting_leaves, value_at
-from lift_core.store import FORMAT, Store, replaced_whole
+from lift_core.store import FORMAT, Store, file_sha256, replaced_whole
 
 
 def default_workspace() -> Path:
@@ -106,13 +106,10 @@ class Workspace(BaseModel):
                 return record["sha256"]
         except (OSError, ValueError, KeyError):
             pass
-        h = hashlib.sha256()
-        with open(path, "rb") as f:
-            while block := f.read(1 << 20):
-                h.update(block)
+        sha256 = file_sha256(path)
         with replaced_whole(memo) as tmp:
-            tmp.write_text(json.dumps({"path": str(path), "stat": seen, "sha256": h.hexdigest()}))
-        return h.hexdigest()
+            tmp.write_text(json.dumps({"path": str(path), "stat": seen, "sha256": sha256}))
+        return sha256
 
     def record_seconds(self, key: str, seconds: float) -> None:
         """Keep how long the stage of `key` took to compute (`timings/<key>.json`, written whole), for the reports
