@@ -58,7 +58,7 @@ def test_deployments_register_and_the_benchmark_fans_scenes_out_to_both_workers(
     scene run and reads every row from the cache."""
     api_url = child_env["PREFECT_API_URL"]
     env = {**child_env, "LIFT3D_REPO": str(REPO),
-           "PREFECT_WORKER_QUERY_SECONDS": "2"}                  # a worker polls for scheduled runs every 2 s
+           "PREFECT_WORKER_QUERY_SECONDS": "1"}                  # a worker polls for scheduled runs every second
     started = []
 
     def start(*args, log):

@@ -7,6 +7,7 @@ naming it."""
 from __future__ import annotations
 
 import argparse
+import gc
 import os
 import sys
 
@@ -18,7 +19,7 @@ from flows.cli import bench, folders, page, runs, scenes, upkeep
 from flows.cli.common import UsageError
 from lift_core.config import ConfigError
 
-__all__ = ["UsageError", "build_parser", "main"]
+__all__ = ["UsageError", "build_parser", "main", "run"]
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -27,6 +28,16 @@ def build_parser() -> argparse.ArgumentParser:
     for group in (scenes, runs, folders, page, upkeep, bench):
         group.add_parsers(sub)
     return parser
+
+
+def run() -> None:
+    """The `lift3d` command as a process: `main` on sys.argv, then exit with its code. The objects alive then are
+    frozen first (`gc.freeze`), so that the interpreter's last garbage collection, which would walk torch's and
+    Prefect's millions of objects only to free memory the exit frees anyway, is skipped: 0.5 to 0.9 s a command.
+    Exit handlers still run."""
+    code = main()
+    gc.freeze()
+    sys.exit(code)
 
 
 def main(argv: list[str] | None = None) -> int:
