@@ -3,17 +3,12 @@
 # (MASt3R at 448, `paper`'s). docs/paper-settings.md gives the source of every value that differs from `paper`; a test
 # keeps the two in step. Needs ViewCrafter's code folder and model.ckpt (ViewCrafter_25), a MASt3R checkpoint and a GPU.
 base: paper
-trajectory:              # the official clips' paths, each spread over 25 frames: "the LVDM produces 25 frames at a
-  frames_per_clip: 25    # time" (16 in the official plan); steps x 15 / 24, so every clip ends where the official
-  levels: 2              # one does
-  skip_backtracking: true
-  directions:
-    - {name: left, motion: orbit, step: 3.515625, pivot_distance: 0.8}
-    - {name: right, motion: orbit, step: 3.515625, pivot_distance: 0.8}
-    - {name: up, motion: translate, start: 0.2, step: 0.0546875}
-    - {name: down, motion: translate, start: 0.2, step: 0.0546875}
+trajectory: viewcrafter  # the official tree of clips (2 levels, 16 clips), 25 frames each ("the LVDM produces 25
+                         # frames at a time"), in ViewCrafter's own parameterisation: 24-degree orbits about the
+                         # centre pixel's depth, translations of 0.2 of it (lift_core/config.py, docs/generation.md)
 generation:
   backend: viewcrafter   # set viewcrafter.code_dir (a clone of ViewCrafter) and viewcrafter.checkpoint (model.ckpt)
+  depth_unit: centre     # plan units: the input view's centre-pixel depth, as ViewCrafter measures its paths
   viewcrafter:
     model: ViewCrafter_25
     steps: 50

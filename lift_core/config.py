@@ -87,6 +87,9 @@ class DirectionSettings(Settings):
         "to the anchor, so frame k moves k * step from it whatever the start",
     )
     pivot_distance: float = Field(default=0.8, gt=0, description="orbit pivot distance ahead of the anchor camera")
+    elevation: float = Field(default=0.0, ge=-90, le=90, description="left/right orbit: degrees the axis it turns "
+                             "about leans back from the camera's vertical, through the pivot (ViewCrafter's "
+                             "`elevation`: the input camera looks that far down onto an upright scene)")
 
 
 class TrajectorySettings(Settings):
@@ -125,7 +128,7 @@ class TrajectorySettings(Settings):
         if len(set(names)) != len(names):
             raise ValueError(f"directions must be distinct, got {names}")
         if not names and not self.file:
-            raise ValueError("give at least one direction, a preset (official, small, tiny) or a camera-path file")
+            raise ValueError("give at least one direction, a preset (official, small, tiny, viewcrafter) or a camera-path file")
         return self
 
 
@@ -136,6 +139,20 @@ _OFFICIAL_DIRECTIONS = (
     {"name": "down", "motion": "translate", "start": 0.2, "step": 0.0875},
 )
 
+# The official plan's four directions in ViewCrafter's parameterisation (configs/infer_config.py), the project's reading
+# for the `viewcrafter` generator with `generation.depth_unit: centre` (the paper does not give ViewCrafter's paths):
+# plan units are the input view's centre-pixel depth; the orbits turn 24 degrees (within its phi range of +-45, below
+# its example paths' 30 and 40) about a pivot at that depth (center_scale 1) with its default elevation of 5 degrees;
+# the translations end 0.2 of that depth away (its pans reach 100 to 200 pixels of that depth: 0.2 to 0.45 of it at a
+# 60-degree field of view). 24 degrees and 0.2 keep at least half of every frame's pixels reached by the anchor's
+# points on the synthetic scene (tests/benchmarks/bench_viewcrafter_conditioning.py, docs/generation.md).
+_VIEWCRAFTER_DIRECTIONS = (
+    {"name": "left", "motion": "orbit", "step": 1.0, "pivot_distance": 1.0, "elevation": 5.0},
+    {"name": "right", "motion": "orbit", "step": 1.0, "pivot_distance": 1.0, "elevation": 5.0},
+    {"name": "up", "motion": "translate", "step": 0.2 / 24},
+    {"name": "down", "motion": "translate", "step": 0.2 / 24},
+)
+
 TRAJECTORY_PRESETS: dict[str, dict[str, Any]] = {
     # The published code's plan: 16 frames a clip, 2 levels, back-tracking skipped -> 16 clips, 241 views.
     "official": {"directions": _OFFICIAL_DIRECTIONS, "frames_per_clip": 16, "levels": 2, "skip_backtracking": True},
@@ -143,6 +160,9 @@ TRAJECTORY_PRESETS: dict[str, dict[str, Any]] = {
     "small": {"directions": _OFFICIAL_DIRECTIONS, "frames_per_clip": 8, "levels": 2, "skip_backtracking": True},
     # 4 clips of 4 frames, one level: 13 views; for demos and fast tests.
     "tiny": {"directions": _OFFICIAL_DIRECTIONS, "frames_per_clip": 4, "levels": 1, "skip_backtracking": True},
+    # The official tree (2 levels, back-tracking skipped: 16 clips) of 25-frame clips in ViewCrafter's ranges, above.
+    "viewcrafter": {"directions": _VIEWCRAFTER_DIRECTIONS, "frames_per_clip": 25, "levels": 2,
+                    "skip_backtracking": True},
 }
 
 
@@ -265,9 +285,14 @@ class GenerationSettings(Settings):
     frames_dir: str | None = Field(json_schema_extra=NAMES_PATH, default=None, description="frames: folder holding one sub-folder or video per clip")
     fov_x_deg: float = Field(default=60.0, gt=5, lt=170, description="horizontal field of view assumed for the input "
                              "image when its focal length is unknown")
-    warp_median_depth: float = Field(default=1.0, gt=0, description="warp, viewcrafter: the anchor's relative depth map "
-                                     "is scaled so its median is this many scene units before its points are "
-                                     "rendered along the clip (the plan's orbit pivot is 0.8 ahead)")
+    depth_unit: Literal["median", "centre"] = Field(
+        default="median", description="warp, viewcrafter: what one unit of the plan is in the input view's relative "
+        "depth map before its points are rendered along the clips: median: its median depth is warp_median_depth "
+        "units; centre: its depth at the centre pixel (H//2, W//2) is one unit, ViewCrafter's (its orbits pivot at "
+        "that depth times center_scale, its pans move in units of it; the `viewcrafter` trajectory preset is in it)")
+    warp_median_depth: float = Field(default=1.0, gt=0, description="warp, viewcrafter, with depth_unit median: the "
+                                     "anchor's relative depth map is scaled so its median is this many scene units "
+                                     "(the official plan's orbit pivot is 0.8 ahead)")
     anchor_depth: Literal["input", "median"] = Field(
         default="input", description="warp, viewcrafter: the depth of a later anchor (a first-level clip's last frame): "
         "its relative depth scaled to agree with the input view's points seen from its camera (input: every clip "

@@ -120,6 +120,8 @@ def direction_motion(direction: DirectionSettings, k: int) -> np.ndarray:
     # Orbit: rotate the camera about the pivot p = (0, 0, d) so that it keeps looking at p. The centre moves by
     # p - R p, which heads along `axis` for a rotation about axis x forward.
     rot_axis = np.cross(axis, np.array([0.0, 0.0, 1.0]))
+    if direction.name in ("left", "right"):        # the vertical axis leant back by the elevation, about x
+        rot_axis = axis_angle_to_rotmat(np.array([1.0, 0.0, 0.0]), np.radians(direction.elevation)) @ rot_axis
     R = axis_angle_to_rotmat(rot_axis, np.radians(direction.step * k))
     pivot = np.array([0.0, 0.0, direction.pivot_distance])
     return make_c2w(R, pivot - R @ pivot)

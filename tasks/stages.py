@@ -48,9 +48,10 @@ def depth_model_reads(c: dict) -> list[str]:
 
 def generation_reads(c: dict) -> list[str]:
     """The settings the configured generator reads (`pipeline.generate_clip`)."""
-    own = {"warp": ["generation.warp_median_depth", "generation.anchor_depth", *depth_model_reads(c)],
-           "viewcrafter": ["generation.viewcrafter", "generation.warp_median_depth", "generation.anchor_depth",
-                           *depth_model_reads(c)],
+    own = {"warp": ["generation.depth_unit", "generation.warp_median_depth", "generation.anchor_depth",
+                    *depth_model_reads(c)],
+           "viewcrafter": ["generation.viewcrafter", "generation.depth_unit", "generation.warp_median_depth",
+                           "generation.anchor_depth", *depth_model_reads(c)],
            "motionctrl": ["generation.motionctrl"], "frames": ["generation.frames_dir"],
            "oracle": ["scene", "render", "distortion"]}[c["generation"]["backend"]]
     return ["generation.backend", "generation.seed", *INPUT_K, *own]

@@ -46,7 +46,7 @@ def test_plan_poses_round_trip_through_a_file_and_a_hand_edit(capsys, tmp_path):
 
 def test_plan_bad_preset_is_an_error_with_choices(capsys):
     assert main(["plan", "--preset", "nope", "--json"]) == 2
-    assert "allowed: official, small, tiny" in capsys.readouterr().err
+    assert "allowed: official, small, tiny, viewcrafter" in capsys.readouterr().err
 
 
 def test_bench_splat_names_the_bad_coherence_and_its_choices(capsys):

@@ -176,3 +176,20 @@ def test_a_later_anchors_depth_keeps_the_input_views_scale(scene_and_view):
     away[:3, :3] = away[:3, :3] @ np.diag([-1.0, 1.0, -1.0])   # turned to face away from the scene
     with pytest.raises(ValueError, match="generation.anchor_depth: median"):
         anchor_depth(depth_of, later.rgb, K, view.rgb, away, place=True)
+
+
+def test_the_anchors_relative_depth_is_in_the_plans_unit_median_or_centre_pixel():
+    from lift_core.depth.calibration import CalibrationError, relative_depth
+
+    disparity = np.array([[0.5, 0.25, 0.0], [1.0, 0.2, 0.5], [0.1, 0.4, 2.0]])     # 0: sky, no depth
+    median = relative_depth(disparity, "disparity", "median", 3.0)
+    valid = disparity > 0
+    assert np.median(median[valid]) == pytest.approx(3.0) and (median[~valid] == 0).all()
+    np.testing.assert_allclose(median[valid] * disparity[valid], median[0, 0] * 0.5)     # depth = scale / disparity
+    centre = relative_depth(disparity, "disparity", "centre")
+    assert centre[1, 1] == pytest.approx(1.0)                                           # ViewCrafter's unit
+    np.testing.assert_allclose(centre[valid], 0.2 / disparity[valid], rtol=1e-6)
+    sky_ahead = disparity.copy()
+    sky_ahead[1, 1] = 0.0
+    with pytest.raises(CalibrationError, match="centre pixel has no depth.*depth_unit: median"):
+        relative_depth(sky_ahead, "disparity", "centre")

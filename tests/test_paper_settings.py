@@ -4,7 +4,6 @@ the preset's value, and every row names a setting the preset has."""
 import re
 from pathlib import Path
 
-import numpy as np
 import yaml
 
 from lift_core.config import TrajectorySettings, load_config
@@ -86,14 +85,17 @@ def test_the_viewcrafter_variant_differs_from_the_paper_preset_exactly_where_its
     assert variant.matching == paper.matching and variant.matching.backend == "mast3r"
     assert variant.matching.image_size == 448
     rows = _variant_rows()
-    assert rows.pop("trajectory") == "official, 25 frames"
+    assert rows.pop("trajectory") == "viewcrafter"
     ours, theirs = (dict(_leaves(c.model_dump(mode="json"))) for c in (variant, paper))
     differ = {key for key in ours if ours[key] != theirs[key] and key != "name" and not key.startswith("trajectory.")}
     assert differ == set(rows)
     assert {key: _parse(rows[key]) for key in rows} == {key: ours[key] for key in rows}
-    # The same articulated clips as the official plan, 25 frames each: every clip ends on the official clip's pose.
+    # The official tree of clips, 25 frames each, in ViewCrafter's ranges: orbits within its phi of +-45 degrees
+    # (configs/infer_config.py) and translations within 0.45 of the centre pixel's depth.
     long, official = plan_trajectory(variant.trajectory), plan_trajectory(paper.trajectory)
     assert [c.id for c in long.clips] == [c.id for c in official.clips]
     assert all(len(c.views) == 25 for c in long.clips) and long.num_views == 385
-    for a, b in zip(long.clips, official.clips):
-        np.testing.assert_allclose(long.c2w[a.views[-1]], official.c2w[b.views[-1]], atol=1e-12)
+    assert variant.trajectory == TrajectorySettings.model_validate("viewcrafter")
+    for direction in variant.trajectory.directions:
+        reach = direction.step * 24
+        assert reach <= 45 if direction.motion == "orbit" else reach <= 0.45

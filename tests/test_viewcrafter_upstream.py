@@ -27,6 +27,7 @@ from tests.viewcrafter_tiny import random_checkpoint, write_stand_in_config
 pytestmark = pytest.mark.upstream
 
 SIZE = (64, 128)            # (h, w) the tests render at in place of the release's 576 x 1024
+POINTS = (32, 64)           # (h, w) the points are rasterised at in place of 288 x 512
 
 
 @pytest.fixture(scope="module")
@@ -127,10 +128,10 @@ def plane_request(frames: int, size=(48, 80)) -> ClipRequest:
 
 
 def test_a_clip_is_the_anchor_then_frames_from_renders_at_the_release_size(tiny, on_cpu, monkeypatch):
-    monkeypatch.setitem(vc.MODELS, "ViewCrafter_25", ("inference_pvd_1024.yaml", 25, SIZE))
+    monkeypatch.setitem(vc.MODELS, "ViewCrafter_25", ("inference_pvd_1024.yaml", 25, SIZE, POINTS))
     settings = settings_of(tiny, steps=2)
     generator = vc.ViewCrafterGenerator(*vc.load_model(settings), settings,
-                                        depth_of=lambda image: np.full(image.shape[:2], 2.0, np.float32))
+                                        depth_of=lambda image: np.full(image.shape[:2], 0.96, np.float32))
     seen = []
     sample = generator.sample
     monkeypatch.setattr(generator, "sample", lambda renders, seed, on_step=None: seen.append(renders) or
@@ -141,11 +142,16 @@ def test_a_clip_is_the_anchor_then_frames_from_renders_at_the_release_size(tiny,
     assert np.array_equal(frames[0], request.anchor)
     renders = seen[0].numpy()
     assert renders.shape == (25, *SIZE, 3)
-    # A plane 2 ahead seen from 0.02 k to the right, at the render size (focal 60 x 128 / 80 = 96): the anchor's
-    # pixels move 96 x 0.02 k / 2 = 0.96 k pixels left, and the right edge opens a hole of that width.
+    # A plane 0.96 ahead seen from 0.02 k to the right, rasterised at 32 x 64 (focal 60 x 64 / 80 = 48): the anchor's
+    # points move 48 x 0.02 k / 0.96 = k pixels left, onto pixel centres, and the right edge opens a hole of 2 k
+    # columns at the release's 128.
     assert np.abs(renders[0] - vc._resize(request.anchor, SIZE) / 255.0).max() < 1e-6
-    assert (renders[24][:, -20:] == 0).all(axis=-1).mean() > 0.9
-    assert (renders[24][:, :-30] == 0).all(axis=-1).mean() < 0.01
+    assert (renders[24][:, -40:] == 0).all(axis=-1).mean() > 0.9
+    assert (renders[24][:, :-56] == 0).all(axis=-1).mean() < 0.01
+    points = vc._resize(request.anchor, POINTS).astype(np.float32) / 255.0
+    expected = torch.nn.functional.interpolate(torch.from_numpy(points[:, 1:40]).permute(2, 0, 1)[None],
+                                               scale_factor=2, mode="bilinear", align_corners=False)
+    assert np.abs(renders[1][2:-2, 2:76] - expected[0].permute(1, 2, 0).numpy()[2:-2, 2:76]).max() < 1e-5
 
 
 def test_a_clip_of_another_length_than_the_release_makes_is_refused_naming_both(tiny, on_cpu):
@@ -191,8 +197,10 @@ def test_a_device_the_ddim_sampler_does_not_keep_its_schedule_on_is_refused(tiny
 def test_a_tiny_lift_with_viewcrafter_through_the_flow(tiny, on_cpu, monkeypatch, photo, tmp_path):
     from flows.lift import LiftOptions, lift
 
-    # The tiny plan's 4-frame clips at the tiny preset's 128 x 96, in place of the release's 25 at 576 x 1024.
-    monkeypatch.setitem(vc.MODELS, "ViewCrafter_25", ("inference_pvd_1024.yaml", 4, (96, 128)))
+    # The tiny plan's 4-frame clips at the tiny preset's 128 x 96, in place of the release's 25 at 576 x 1024; the
+    # points rasterised at 192 x 256, where a disc of 0.01 NDC is 0.96 pixels (1.44 at the release's 288 x 512), so
+    # that the renders, which go on as the frames below, have few holes.
+    monkeypatch.setitem(vc.MODELS, "ViewCrafter_25", ("inference_pvd_1024.yaml", 4, (96, 128), (192, 256)))
     # The random tiny model's frames are noise no matcher can register: upstream's sampling runs for every clip, and
     # the renders it was conditioned on go on as the frames.
     sampled = []
@@ -217,15 +225,12 @@ def test_a_tiny_lift_with_viewcrafter_through_the_flow(tiny, on_cpu, monkeypatch
     assert sampled == [(4, 96, 128, 3)] * report["counts"]["clips"]
 
 
-@pytest.mark.parametrize("name", ["left", "loop1", "loop2", "wave1", "zoomin1"])
-def test_viewcrafters_trajectory_files_give_the_cameras_its_generate_traj_txt_gives(name, tmp_path):
-    from lift_core.config import TrajectorySettings
-    from lift_core.trajectory import plan_from_camera_path, read_camera_path
-
+def upstream_path(phi: list[float], theta: list[float], r: list[float]) -> np.ndarray:
+    """The c2w [25, 4, 4] (OpenCV, relative to the input camera) of ViewCrafter's `generate_traj_txt` for these lines,
+    about its pivot at depth 1 (`world_point_to_obj`, r = 1: the centre pixel's depth, center_scale 1) with its
+    default elevation of 5 degrees."""
     pvd = viewcrafter_module("utils/pvd_utils.py", "viewcrafter_pvd_utils")
     pvd.PerspectiveCameras = lambda **cameras: cameras              # what PyTorch3D would be handed
-    text = (viewcrafter_root() / "test" / "trajs" / f"{name}.txt").read_text()
-    phi, theta, r = ([float(v) for v in line.split()] for line in text.splitlines()[:3])
     anchor, _ = pvd.world_point_to_obj(poses=torch.eye(4)[None], points=torch.zeros(1, 1, 1, 3), k=0, r=1.0,
                                        elevation=5.0, device="cpu")
     cameras, views = pvd.generate_traj_txt(anchor, 576, 1024, torch.tensor([[800.0]]), torch.tensor([[512.0, 288.0]]),
@@ -234,8 +239,16 @@ def test_viewcrafters_trajectory_files_give_the_cameras_its_generate_traj_txt_gi
     w2c[:, :3, :3], w2c[:, :3, 3] = cameras["R"].permute(0, 2, 1), cameras["T"]
     c2w = torch.linalg.inv(w2c)
     c2w[:, :3, :2] *= -1                                             # PyTorch3D's left-up-forward back to OpenCV's
-    theirs = (torch.linalg.inv(anchor[0]) @ c2w).double().numpy()    # relative to the input camera
+    return (torch.linalg.inv(anchor[0]) @ c2w).double().numpy()
 
+
+@pytest.mark.parametrize("name", ["left", "loop1", "loop2", "wave1", "zoomin1"])
+def test_viewcrafters_trajectory_files_give_the_cameras_its_generate_traj_txt_gives(name, tmp_path):
+    from lift_core.config import TrajectorySettings
+    from lift_core.trajectory import plan_from_camera_path, read_camera_path
+
+    text = (viewcrafter_root() / "test" / "trajs" / f"{name}.txt").read_text()
+    theirs = upstream_path(*([float(v) for v in line.split()] for line in text.splitlines()[:3]))
     (tmp_path / f"{name}.txt").write_text(text)
     document = read_camera_path(tmp_path / f"{name}.txt", frames_per_clip=25)
     ours = np.asarray(document["clips"][0]["poses"])
@@ -245,6 +258,19 @@ def test_viewcrafters_trajectory_files_give_the_cameras_its_generate_traj_txt_gi
     assert np.abs(ours[-1] - ours[0]).max() > 0.05 or name.startswith("loop")     # the camera moved
     plan = plan_from_camera_path(document, TrajectorySettings(file=str(tmp_path / f"{name}.txt"), frames_per_clip=25))
     assert plan.num_views == 25
+
+
+@pytest.mark.parametrize("direction, phi", [("left", -24.0), ("right", 24.0)])
+def test_the_viewcrafter_plans_orbits_are_viewcrafters_own_about_the_centre_pixels_depth(direction, phi):
+    """The `viewcrafter` trajectory preset's first-level orbits (plan units: the centre pixel's depth, with
+    `generation.depth_unit: centre`) are the cameras ViewCrafter makes for phi 0 to -+24 degrees, theta and r 0."""
+    from lift_core.config import TrajectorySettings
+    from lift_core.trajectory import plan_trajectory
+
+    plan = plan_trajectory(TrajectorySettings.model_validate("viewcrafter"))
+    ours = plan.clip_c2w(plan.clip(direction))
+    np.testing.assert_allclose(ours, upstream_path([0.0, phi], [0.0, 0.0], [0.0, 0.0]), atol=2e-5)
+    assert np.linalg.norm(ours[-1][:3, 3]) > 0.3            # 24 degrees about a pivot 1 ahead: 0.42 away
 
 
 def test_viewcrafters_packages_are_its_own_even_beside_another_utils(tiny, monkeypatch, tmp_path):

@@ -108,7 +108,7 @@ def cmd_generate(args) -> int:
 
 def add_parsers(sub) -> None:
     p = sub.add_parser("plan", help="print the articulated trajectory plan's summary, or its camera path")
-    p.add_argument("--preset", default="official", help="trajectory preset (official, small, tiny)")
+    p.add_argument("--preset", default="official", help="trajectory preset (official, small, tiny, viewcrafter)")
     p.add_argument("--config", help="take the trajectory from this config (YAML path or preset name)")
     p.add_argument("--file", help="a camera-path JSON (or a nerfstudio camera-path export) of your own clips")
     p.add_argument("--poses", action="store_true", help="print the plan as a camera-path JSON (every clip's 4x4 "

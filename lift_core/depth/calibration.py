@@ -75,13 +75,22 @@ def calibrate(mono: np.ndarray, kind: Literal["depth", "disparity"], coarse_dept
     return depth, {"scale": scale, "shift": shift, "space": fit_space, "pixels": int(valid.sum())}
 
 
-def depth_with_median(mono: np.ndarray, kind: Literal["depth", "disparity"], median_depth: float) -> np.ndarray:
-    """Return a z-depth [H, W] float32 from a relative map, scaled so its median is `median_depth` (no metric depth
-    to calibrate against yet: the warp generator needs a depth before matching has run). Disparity is inverted; a
-    relative map's shift is unknown and taken as zero."""
+def relative_depth(mono: np.ndarray, kind: Literal["depth", "disparity"], unit: Literal["median", "centre"] = "median",
+                   median_depth: float = 1.0) -> np.ndarray:
+    """Return a z-depth [H, W] float32 (0 where none) from a relative map, in a unit of its own (no metric depth to
+    calibrate against yet: the warp and ViewCrafter generators need a depth before matching has run): `median`
+    scales it so its median is `median_depth`; `centre` so the depth at its centre pixel (H // 2, W // 2) is 1, as
+    ViewCrafter measures its trajectories. Disparity is inverted; a relative map's shift is unknown and taken as
+    zero."""
     m = np.asarray(mono, dtype=np.float64)
     depth = np.where(m > 0, 1.0 / np.maximum(m, 1e-12), 0.0) if kind == "disparity" else np.where(m > 0, m, 0.0)
     valid = depth > 0
     if not valid.any():
         raise CalibrationError("the monocular map has no positive values to turn into depth")
+    if unit == "centre":
+        centre = depth[depth.shape[0] // 2, depth.shape[1] // 2]
+        if centre <= 0:
+            raise CalibrationError("the image's centre pixel has no depth (sky or an invalid value) to measure the "
+                                   "plan in; set generation.depth_unit: median")
+        return (depth / centre).astype(np.float32)
     return (depth * (median_depth / np.median(depth[valid]))).astype(np.float32)

@@ -9,18 +9,18 @@ __all__ = ["ClipRequest", "FrameGenerator", "make_generator", "run_plan"]
 
 def make_generator(settings, depth_estimator=None) -> FrameGenerator:
     """Return the generator named by `settings.backend` (GenerationSettings). `warp` and `viewcrafter` take the
-    anchor's depth from `depth_estimator` (the depth stage's protocol), scaled to `settings.warp_median_depth`, a later
-    anchor's placed in the input view's scale as `settings.anchor_depth` says (`warp.anchor_depth`). The oracle is
-    built by callers that hold a synthetic scene."""
+    anchor's depth from `depth_estimator` (the depth stage's protocol) in the plan's unit (`settings.depth_unit`), a
+    later anchor's placed in the input view's scale as `settings.anchor_depth` says (`warp.anchor_depth`). The oracle
+    is built by callers that hold a synthetic scene."""
     if settings.backend in ("warp", "viewcrafter"):
-        from lift_core.depth.calibration import depth_with_median
+        from lift_core.depth.calibration import relative_depth
 
         if depth_estimator is None:
             raise ValueError(f"the {settings.backend} generator needs a depth estimator for the anchor frames")
 
         def depth_of(anchor):
             mono = depth_estimator.estimate(anchor)
-            return depth_with_median(mono.map, mono.kind, settings.warp_median_depth)
+            return relative_depth(mono.map, mono.kind, settings.depth_unit, settings.warp_median_depth)
 
         if settings.backend == "warp":
             from lift_core.generation.warp import WarpGenerator

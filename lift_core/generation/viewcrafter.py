@@ -1,11 +1,12 @@
 """`viewcrafter` generator: ViewCrafter (Drexubery/ViewCrafter), a video diffusion model that takes no camera poses,
 only renders of the anchor's point cloud along the camera path.
 
-For each clip: the anchor, resized to the model's size (576 x 1024, or 320 x 512 for ViewCrafter_25_512), gets its
-depth from the run's depth backend (scaled to `generation.warp_median_depth`; a second-level anchor's placed in the
-input view's scale, `warp.anchor_depth`), its pixels are splatted into every
-camera of the clip by the project's own point renderer (`forward_splat`, the warp generator's; pixels the points do
-not reach stay black, as upstream's renders have them), and frame 0 is the anchor itself. Those renders go through
+For each clip: the anchor, resized to DUSt3R's size (288 x 512; 320 x 512 for ViewCrafter_25_512), gets its depth from
+the run's depth backend (scaled to `generation.warp_median_depth`; a second-level anchor's placed in the input view's
+scale, `warp.anchor_depth`); its pixels, as points, are rendered into every camera of the clip by PyTorch3D's point
+rule as ViewCrafter renders its cloud (`points.render_points`: discs of radius 0.01 NDC, the 10 nearest a pixel,
+alpha-composited over black, so pixels no point reaches stay black), resized bilinearly to the model's size (576 x
+1024), and frame 0 is the anchor itself at that size. Those renders go through
 ViewCrafter's own `image_guided_synthesis` (utils/diffusion_utils.py), called from the user's clone of the
 repository as its `ViewCrafter.run_diffusion` calls it: DDIM with the settings of configs/infer_config.py, the fixed
 prompt, frame stride 10, frame 0 as the image condition, under float16 autocast on CUDA. The frames come back at the
@@ -38,20 +39,22 @@ import cv2
 import numpy as np
 import torch
 
-from lift_core.cameras import c2w_to_w2c
+from lift_core.cameras import c2w_to_w2c, pixel_rays
 from lift_core.checkpoints import load_checkpoint
 from lift_core.config import ViewCrafterSettings
 from lift_core.generation.base import ClipRequest
-from lift_core.generation.warp import anchor_depth, forward_splat
+from lift_core.generation.points import render_points
+from lift_core.generation.warp import anchor_depth
 
-# The releases (ViewCrafter's README, "Models"): their config, frames per clip and (height, width).
+# The releases (ViewCrafter's README, "Models"): their config, frames per clip, (height, width) of the frames, and
+# (height, width) the point cloud is rasterised at: DUSt3R's 512-pixel width (`load_images(size=512)`), the render
+# then resized to the frame size (`nvs_single_view`: F.interpolate to 576 x 1024).
 MODELS = {
-    "ViewCrafter_25": ("inference_pvd_1024.yaml", 25, (576, 1024)),
-    "ViewCrafter_16": ("inference_pvd_1024.yaml", 16, (576, 1024)),
-    "ViewCrafter_25_512": ("inference_pvd_512.yaml", 25, (320, 512)),
+    "ViewCrafter_25": ("inference_pvd_1024.yaml", 25, (576, 1024), (288, 512)),
+    "ViewCrafter_16": ("inference_pvd_1024.yaml", 16, (576, 1024), (288, 512)),
+    "ViewCrafter_25_512": ("inference_pvd_512.yaml", 25, (320, 512), (320, 512)),
 }
 OPEN_CLIP_ENCODERS = ("FrozenOpenCLIPEmbedder", "FrozenOpenCLIPImageEmbedderV2")
-MIN_COVERAGE = 0.3          # a rendered pixel with less splat weight than this is a hole
 
 
 class ViewCrafterError(ValueError):
@@ -66,6 +69,11 @@ def frames_per_clip(settings: ViewCrafterSettings) -> int:
 def render_size(settings: ViewCrafterSettings) -> tuple[int, int]:
     """(height, width) of the renders and frames the release works at."""
     return MODELS[settings.model][2]
+
+
+def points_size(settings: ViewCrafterSettings) -> tuple[int, int]:
+    """(height, width) the anchor's points are rasterised at before the render is resized to `render_size`."""
+    return MODELS[settings.model][3]
 
 
 # ViewCrafter's top-level packages. Neither has an __init__.py, and `utils` is a common name: a regular `utils`
@@ -181,14 +189,24 @@ def load_model(settings: ViewCrafterSettings):
     return code, model
 
 
-def conditioning(anchor: np.ndarray, depth: np.ndarray, K: np.ndarray, c2w: np.ndarray) -> np.ndarray:
-    """Renders [T, h, w, 3] float32 in [0, 1] of the anchor [h, w, 3] uint8 with z-depth [h, w] (intrinsics K, at
-    that size) into each camera of `c2w` [T, 4, 4] (relative to the anchor); frame 0 is the anchor, holes are 0."""
-    renders = [anchor.astype(np.float32) / 255.0]
+def conditioning(anchor: np.ndarray, depth: np.ndarray, K: np.ndarray, c2w: np.ndarray, frame: np.ndarray
+                 ) -> tuple[np.ndarray, np.ndarray]:
+    """ViewCrafter's renders of the anchor [h, w, 3] uint8 with z-depth [h, w] (0: no point; intrinsics K at that
+    size) into each camera of `c2w` [T, 4, 4] (relative to the anchor), by PyTorch3D's point rule at the anchor's
+    size resized bilinearly to the size of `frame` [H, W, 3] uint8 (the anchor at the model's size), which is frame 0
+    as upstream puts it. Returns (renders [T, H, W, 3] float32 in [0, 1], reached [T, h, w] bool: the pixels at the
+    anchor's size that some point reaches)."""
+    h, w = depth.shape
+    valid = depth.reshape(-1) > 0
+    points = (pixel_rays(K, w, h) * depth[..., None]).reshape(-1, 3)[valid]
+    colours = anchor.reshape(-1, 3)[valid].astype(np.float32) / 255.0
+    renders, reached = [frame.astype(np.float32) / 255.0], [np.ones((h, w), bool)]
     for pose in c2w[1:]:
-        rgb, cover = forward_splat(anchor, depth, K, c2w_to_w2c(pose))
-        renders.append(np.where(cover[..., None] >= MIN_COVERAGE, rgb / 255.0, 0.0).astype(np.float32))
-    return np.stack(renders)
+        w2c = c2w_to_w2c(pose)
+        image, hit = render_points(points @ w2c[:3, :3].T + w2c[:3, 3], colours, K, (h, w), frame.shape[:2])
+        renders.append(image)
+        reached.append(hit)
+    return np.stack(renders).astype(np.float32), np.stack(reached)
 
 
 def _resize(image: np.ndarray, size_hw: tuple[int, int]) -> np.ndarray:
@@ -235,12 +253,13 @@ class ViewCrafterGenerator:
                                    f"clip; clip {request.clip_id!r} of the plan has {T}: set "
                                    f"trajectory.frames_per_clip: {expected}")
         H, W = request.anchor.shape[:2]
-        h, w = render_size(self.settings)
+        size, (h, w) = render_size(self.settings), points_size(self.settings)
         anchor = _resize(request.anchor, (h, w))
         K = np.diag([w / W, h / H, 1.0]) @ request.K
         reference = None if request.reference is None else _resize(request.reference, (h, w))
         depth = anchor_depth(self.depth_of, anchor, K, reference, request.anchor_c2w, self.place)
-        renders = torch.from_numpy(conditioning(anchor, depth, K, request.c2w))
+        renders, _ = conditioning(anchor, depth, K, request.c2w, _resize(request.anchor, size))
+        renders = torch.from_numpy(renders)
         frames = self.sample(renders, request.seed, request.on_step)
         out = np.clip(np.round((frames.cpu().numpy() + 1.0) * 127.5), 0, 255).astype(np.uint8)
         out = np.stack([_resize(frame, (H, W)) for frame in out])

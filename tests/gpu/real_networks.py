@@ -235,6 +235,7 @@ def step_viewcrafter(args) -> dict:
         import lift_core.generation.viewcrafter as vc
 
         vc.render_size = lambda _: (height, width)
+        vc.points_size = lambda _: (height // 2, width // 2)
     out = generator.generate(clip_request(plan, plan.clip("right"), anchor, K, seed=42))
     synchronize(args.device)
     return {"weights": "random" if absent else "real", "missing": absent, "frames": list(out.shape),
