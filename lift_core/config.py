@@ -257,6 +257,14 @@ class ViewCrafterSettings(Settings):
                                "configs/inference_pvd_1024.yaml or inference_pvd_512.yaml, by `model`")
     allow_pickle: bool = Field(default=False, description="allow a checkpoint holding pickled objects beyond tensors "
                                "(Lightning checkpoints may; trusted files only)")
+    points: Literal["dust3r", "depth"] = Field(
+        default="dust3r", description="the anchor's point cloud the renders are made of: dust3r: as ViewCrafter "
+        "builds it, DUSt3R on the anchor and a copy of it, globally aligned, with DUSt3R's own focal length and "
+        "principal point (needs dust3r_checkpoint); depth: the run's depth backend's map unprojected with the "
+        "input's K, pixels without depth put as far as the farthest (no DUSt3R)")
+    dust3r_checkpoint: str | None = Field(json_schema_extra=NAMES_PATH, default=None, description="points dust3r: "
+                                          "ViewCrafter's DUSt3R_ViTLarge_BaseDecoder_512_dpt.pth (or a model "
+                                          "folder), loaded through naver's dust3r as the matcher loads it")
     steps: int = Field(default=50, ge=1, le=1000, description="DDIM steps")
     eta: float = Field(default=1.0, ge=0, description="DDIM eta")
     guidance: float = Field(default=7.5, ge=0, description="classifier-free guidance scale")

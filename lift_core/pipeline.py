@@ -81,6 +81,10 @@ def _checkpoints(config: LiftConfig) -> list[tuple[str, str, str | None, str]]:
                     "a clone of github.com/Drexubery/ViewCrafter"),
                    ("checkpoint:viewcrafter", "generation.viewcrafter.checkpoint", v.checkpoint,
                     f"the {v.model} release's model.ckpt")]
+        if v.points == "dust3r":
+            needed.append(("checkpoint:viewcrafter_dust3r", "generation.viewcrafter.dust3r_checkpoint",
+                           v.dust3r_checkpoint, "DUSt3R_ViTLarge_BaseDecoder_512_dpt.pth (ViewCrafter's point "
+                           "cloud; or set generation.viewcrafter.points: depth)"))
     if config.generation.backend == "frames":
         needed.append(("frames", "generation.frames_dir", config.generation.frames_dir,
                        "a folder with a sub-folder per clip"))

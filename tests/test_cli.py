@@ -123,6 +123,12 @@ def test_doctor_names_the_configured_backends_and_the_licences_of_the_optional_o
     assert last_json(capsys)["backends"]["viewcrafter:code"] == {
         "ok": False, "why": f"generation.viewcrafter.code_dir = {missing}: does not exist; point it at a clone of "
                             "github.com/Drexubery/ViewCrafter"}
+    dust3r = ["--set", f"generation.viewcrafter.dust3r_checkpoint={missing}"]      # ViewCrafter's cloud: DUSt3R
+    assert main(["doctor", "--config", "paper-viewcrafter", "--json", *dust3r]) == 0
+    assert "does not exist" in last_json(capsys)["backends"]["checkpoint:viewcrafter_dust3r"]["why"]
+    assert main(["doctor", "--config", "paper-viewcrafter", "--json", *dust3r, "--set",
+                 "generation.viewcrafter.points=depth"]) == 0
+    assert "checkpoint:viewcrafter_dust3r" not in last_json(capsys)["backends"]
 
 
 def test_scene_lists_resolve_names_files_and_presets(tmp_path):

@@ -24,7 +24,7 @@ def _leaves(data: dict, prefix: str = ""):
 def _table_rows() -> dict[str, str]:
     text = (REPO / "docs" / "paper-settings.md").read_text()
     section = text[text.index("## Every setting"):text.index("## The `paper-viewcrafter` preset")]
-    rows = re.findall(r"^\| `([a-z_.]+)` \| `([^`]*)` \|", section, flags=re.M)
+    rows = re.findall(r"^\| `([a-z0-9_.]+)` \| `([^`]*)` \|", section, flags=re.M)
     assert len(rows) == len({key for key, _ in rows}), "a setting is listed twice"
     return dict(rows)
 
@@ -72,7 +72,7 @@ def test_the_table_would_catch_a_drifted_value():
 def _variant_rows() -> dict[str, str]:
     text = (REPO / "docs" / "paper-settings.md").read_text()
     section = text[text.index("## The `paper-viewcrafter` preset"):]
-    return dict(re.findall(r"^\| `([a-z_.]+)` \| `([^`]*)` \|", section, flags=re.M))
+    return dict(re.findall(r"^\| `([a-z0-9_.]+)` \| `([^`]*)` \|", section, flags=re.M))
 
 
 def test_the_viewcrafter_variant_differs_from_the_paper_preset_exactly_where_its_table_says():

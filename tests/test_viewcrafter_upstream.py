@@ -129,7 +129,7 @@ def plane_request(frames: int, size=(48, 80)) -> ClipRequest:
 
 def test_a_clip_is_the_anchor_then_frames_from_renders_at_the_release_size(tiny, on_cpu, monkeypatch):
     monkeypatch.setitem(vc.MODELS, "ViewCrafter_25", ("inference_pvd_1024.yaml", 25, SIZE, POINTS))
-    settings = settings_of(tiny, steps=2)
+    settings = settings_of(tiny, steps=2, points="depth")
     generator = vc.ViewCrafterGenerator(*vc.load_model(settings), settings,
                                         depth_of=lambda image: np.full(image.shape[:2], 0.96, np.float32))
     seen = []
@@ -214,6 +214,7 @@ def test_a_tiny_lift_with_viewcrafter_through_the_flow(tiny, on_cpu, monkeypatch
     overrides = ["generation.backend=viewcrafter", f"generation.viewcrafter.code_dir={tiny['root']}",
                  f"generation.viewcrafter.checkpoint={tiny['checkpoint']}",
                  f"generation.viewcrafter.config={tiny['config']}", "generation.viewcrafter.steps=2",
+                 "generation.viewcrafter.points=depth",
                  "generation.viewcrafter.device=cpu"]
     state = lift(str(photo), LiftOptions(config="tiny", set=overrides, workspace=str(tmp_path / "ws"),
                                          out=str(tmp_path / "run")), return_state=True)
@@ -288,3 +289,92 @@ def test_viewcrafters_packages_are_its_own_even_beside_another_utils(tiny, monke
     monkeypatch.setitem(sys.modules, "utils", other)
     with pytest.raises(vc.ViewCrafterError, match="another `utils` package .* already imported"):
         vc.import_code(str(tiny["root"]))
+
+
+@pytest.fixture(scope="module")
+def tiny_dust3r():
+    """A tiny random DUSt3R of the released architecture (tests/published.py), in eval mode, its points bent onto a
+    camera's rays (`tests.upstream.points_onto_rays`: random weights put every point behind the camera)."""
+    from lift_core.matching.mast3r import NETWORKS, model_arguments
+    from tests.published import DUST3R_TINY
+    from tests.upstream import import_upstream, points_onto_rays
+
+    network = getattr(import_upstream("dust3r.model"), NETWORKS["dust3r"].class_name)
+    torch.manual_seed(0)
+    return points_onto_rays(network(**model_arguments(DUST3R_TINY, NETWORKS["dust3r"].class_name)).eval())
+
+
+def textured(h: int, w: int, seed: int = 0) -> np.ndarray:
+    rng = np.random.default_rng(seed)
+    coarse = rng.integers(0, 255, size=(h // 8, w // 8, 3), dtype=np.uint8)
+    return np.ascontiguousarray(np.kron(coarse, np.ones((8, 8, 1), np.uint8)))
+
+
+def test_the_anchors_dust3r_cloud_is_the_one_upstreams_run_dust3r_aligns(tiny_dust3r):
+    """ViewCrafter's own `run_dust3r` (the pinned viewcrafter.py; dust3r's functions from naver's installed package,
+    which its vendored copy only extends) on the reference and the copy `load_initial_images` makes, with its own
+    command-line defaults, gives the points, focal length and principal point the backend renders."""
+    import copy
+
+    from lift_core.generation.anchor_cloud import ALIGNMENT, dust3r_cloud, dust3r_view
+    from tests.upstream import import_upstream
+
+    script = viewcrafter_module("viewcrafter.py", "viewcrafter_script_dust3r")
+    cloud_opt = import_upstream("dust3r.cloud_opt")
+    script.make_pairs = import_upstream("dust3r.image_pairs").make_pairs
+    script.inference = import_upstream("dust3r.inference").inference
+    script.global_aligner, script.GlobalAlignerMode = cloud_opt.global_aligner, cloud_opt.GlobalAlignerMode
+    opts = viewcrafter_module("configs/infer_config.py", "viewcrafter_infer_config").get_parser().parse_args(
+        ["--device", "cpu"])
+    assert ALIGNMENT == {"init": "mst", "niter": opts.niter, "schedule": opts.schedule, "lr": opts.lr}
+    assert opts.dpt_trd == 1.0                  # its depth clip at max x dpt_trd, which the backend leaves out
+
+    image = textured(48, 64)
+    images = [dust3r_view(image, 0)]
+    images = [images[0], copy.deepcopy(images[0])]            # load_initial_images, for a single image
+    images[1]["idx"] = 1
+    upstream = argparse.Namespace(dust3r=tiny_dust3r, device="cpu", opts=opts)
+    script.ViewCrafter.run_dust3r(upstream, input_images=images)
+    scene = upstream.scene
+    with torch.no_grad():
+        c2w = scene.get_im_poses()[-1].double().numpy()
+        theirs = (scene.get_pts3d()[-1].double().numpy() - c2w[:3, 3]) @ c2w[:3, :3]      # in the last camera
+        focal, pp = float(scene.get_focals()[-1]), scene.get_principal_points()[-1].double().numpy()
+
+    ours = dust3r_cloud(tiny_dust3r, image, "cpu")
+    np.testing.assert_allclose(ours.points, theirs, rtol=1e-5, atol=1e-6)
+    np.testing.assert_allclose(ours.K, [[focal, 0, pp[0]], [0, focal, pp[1]], [0, 0, 1]], rtol=1e-6)
+    assert np.array_equal(ours.colours, image) and ours.points.shape == (48, 64, 3)
+    assert ours.depth.std() > 1e-3 * ours.depth.mean()        # not a plane: the network's own points
+
+
+def test_dust3r_clouds_are_measured_in_the_plans_unit_and_a_later_anchor_in_the_inputs_scale(tiny, tiny_dust3r,
+                                                                                              on_cpu):
+    from lift_core.depth.calibration import relative_depth
+    from lift_core.generation.anchor_cloud import dust3r_cloud
+
+    settings = settings_of(tiny)
+    assert settings.points == "dust3r"                        # ViewCrafter's own cloud is the default
+    generator = vc.ViewCrafterGenerator(*vc.load_model(settings), settings, dust3r=tiny_dust3r,
+                                        in_unit=lambda z: relative_depth(z, "depth", "centre"))
+    image, K = textured(48, 64), np.array([[50.0, 0, 32], [0, 50.0, 24], [0, 0, 1]])
+    first = generator.cloud(image, K, image, np.eye(4))
+    raw = dust3r_cloud(tiny_dust3r, image, "cpu")
+    assert first.depth[24, 32] == pytest.approx(1.0, rel=1e-6)                # the centre pixel's depth is the unit
+    np.testing.assert_allclose(first.points, raw.points / raw.depth[24, 32], rtol=1e-5)
+    np.testing.assert_allclose(first.K, raw.K)
+    # A later anchor 0.05 to the right: its own cloud, scaled by the median ratio to the input's points seen from it.
+    later, pose = textured(48, 64, seed=1), make_c2w(np.eye(3), [0.05, 0, 0])
+    placed = generator.cloud(later, K, image, pose)
+    own = dust3r_cloud(tiny_dust3r, later, "cpu")
+    own = own.scaled(1.0 / own.depth[24, 32])
+    seen = vc.seen_depth(first.depth, first.K, np.linalg.inv(pose), own.K, (48, 64))
+    both = seen > 0
+    np.testing.assert_allclose(placed.points, own.points * np.median(seen[both] / own.depth[both]), rtol=1e-5)
+
+
+def test_without_a_dust3r_checkpoint_the_error_names_the_setting_and_the_other_source(tmp_path):
+    with pytest.raises(vc.ViewCrafterError, match="dust3r_checkpoint is not set.*points: depth"):
+        vc.load_dust3r(ViewCrafterSettings())
+    with pytest.raises(vc.ViewCrafterError, match="dust3r_checkpoint .*does not exist"):
+        vc.load_dust3r(ViewCrafterSettings(dust3r_checkpoint=str(tmp_path / "none.pth")))

@@ -330,3 +330,23 @@ def viewcrafter_module(relative: str, name: str):
         module = importlib.util.module_from_spec(spec)
         spec.loader.exec_module(module)
     return module
+
+
+def points_onto_rays(model, focal: float = 60.0):
+    """`model`, a DUSt3R-style network with random weights, with each head's points bent onto the rays of a camera of
+    `focal` pixels at depths 2 +- 0.3 that follow the network's own output (a forward hook): random weights put every
+    point behind the camera, where DUSt3R's focal estimate and global alignment give NaN, while the network still
+    decides every number the aligner sees."""
+    import torch
+
+    def onto_rays(head, inputs, out):
+        pts = out["pts3d"]
+        _, H, W, _ = pts.shape
+        v, u = torch.meshgrid(torch.arange(H) - H / 2, torch.arange(W) - W / 2, indexing="ij")
+        rays = torch.stack([u / focal, v / focal, torch.ones_like(u)], dim=-1).to(pts)
+        depth = 2.0 + 0.3 * torch.tanh(pts.norm(dim=-1, keepdim=True) * 50.0 - 1.0)
+        return {**out, "pts3d": rays * depth}
+
+    model.downstream_head1.register_forward_hook(onto_rays)
+    model.downstream_head2.register_forward_hook(onto_rays)
+    return model

@@ -15,6 +15,15 @@ def make_generator(settings, depth_estimator=None) -> FrameGenerator:
     if settings.backend in ("warp", "viewcrafter"):
         from lift_core.depth.calibration import relative_depth
 
+        def in_unit(depth):
+            return relative_depth(depth, "depth", settings.depth_unit, settings.warp_median_depth)
+
+        if settings.backend == "viewcrafter" and settings.viewcrafter.points == "dust3r":
+            from lift_core.generation.viewcrafter import ViewCrafterGenerator, load_dust3r, load_model
+
+            return ViewCrafterGenerator(*load_model(settings.viewcrafter), settings.viewcrafter,
+                                        place=settings.anchor_depth == "input",
+                                        dust3r=load_dust3r(settings.viewcrafter), in_unit=in_unit)
         if depth_estimator is None:
             raise ValueError(f"the {settings.backend} generator needs a depth estimator for the anchor frames")
 

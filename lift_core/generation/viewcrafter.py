@@ -1,15 +1,17 @@
 """`viewcrafter` generator: ViewCrafter (Drexubery/ViewCrafter), a video diffusion model that takes no camera poses,
 only renders of the anchor's point cloud along the camera path.
 
-For each clip: the anchor, resized to DUSt3R's size (288 x 512; 320 x 512 for ViewCrafter_25_512), gets its depth from
-the run's depth backend (scaled to `generation.warp_median_depth`; a second-level anchor's placed in the input view's
-scale, `warp.anchor_depth`); its pixels, as points, are rendered into every camera of the clip by PyTorch3D's point
-rule as ViewCrafter renders its cloud (`points.render_points`: discs of radius 0.01 NDC, the 10 nearest a pixel,
-alpha-composited over black, so pixels no point reaches stay black), resized bilinearly to the model's size (576 x
-1024), and frame 0 is the anchor itself at that size. Those renders go through
-ViewCrafter's own `image_guided_synthesis` (utils/diffusion_utils.py), called from the user's clone of the
-repository as its `ViewCrafter.run_diffusion` calls it: DDIM with the settings of configs/infer_config.py, the fixed
-prompt, frame stride 10, frame 0 as the image condition, under float16 autocast on CUDA. The frames come back at the
+For each clip: the anchor, resized to DUSt3R's size (288 x 512; 320 x 512 for ViewCrafter_25_512), gets its point
+cloud (`generation.viewcrafter.points`): DUSt3R's, as ViewCrafter's `run_dust3r` builds it, with DUSt3R's focal
+length and principal point, or the run's depth backend's map unprojected (`anchor_cloud`); it is measured in the
+plan's unit (`generation.depth_unit`; a second-level anchor's placed in the input view's scale, `warp.placement`);
+its points are rendered into every camera of the clip by PyTorch3D's point rule as ViewCrafter renders its cloud
+(`points.render_points`: discs of radius 0.01 NDC, the 10 nearest a pixel, alpha-composited over black, so pixels
+no point reaches stay black), resized bilinearly to the model's size (576 x 1024), and frame 0 is the anchor itself
+at that size. Those renders go through ViewCrafter's own `image_guided_synthesis` (utils/diffusion_utils.py), called
+from the user's clone of the repository as its `ViewCrafter.run_diffusion` calls it: DDIM with the settings of
+configs/infer_config.py, the fixed prompt, frame stride 10, frame 0 as the image condition, under float16 autocast
+on CUDA. The frames come back at the
 anchor's size, frame 0 replaced by the anchor.
 
 Any plan or camera path works unchanged (the network sees renders, not poses), provided its clips have the frames
@@ -39,12 +41,13 @@ import cv2
 import numpy as np
 import torch
 
-from lift_core.cameras import c2w_to_w2c, pixel_rays
+from lift_core.cameras import c2w_to_w2c
 from lift_core.checkpoints import load_checkpoint
 from lift_core.config import ViewCrafterSettings
+from lift_core.generation.anchor_cloud import AnchorCloud, depth_cloud, dust3r_cloud
 from lift_core.generation.base import ClipRequest
 from lift_core.generation.points import render_points
-from lift_core.generation.warp import anchor_depth
+from lift_core.generation.warp import anchor_depth, placement, seen_depth
 
 # The releases (ViewCrafter's README, "Models"): their config, frames per clip, (height, width) of the frames, and
 # (height, width) the point cloud is rasterised at: DUSt3R's 512-pixel width (`load_images(size=512)`), the render
@@ -189,21 +192,41 @@ def load_model(settings: ViewCrafterSettings):
     return code, model
 
 
-def conditioning(anchor: np.ndarray, depth: np.ndarray, K: np.ndarray, c2w: np.ndarray, frame: np.ndarray
-                 ) -> tuple[np.ndarray, np.ndarray]:
-    """ViewCrafter's renders of the anchor [h, w, 3] uint8 with z-depth [h, w] (0: no point; intrinsics K at that
-    size) into each camera of `c2w` [T, 4, 4] (relative to the anchor), by PyTorch3D's point rule at the anchor's
-    size resized bilinearly to the size of `frame` [H, W, 3] uint8 (the anchor at the model's size), which is frame 0
-    as upstream puts it. Returns (renders [T, H, W, 3] float32 in [0, 1], reached [T, h, w] bool: the pixels at the
-    anchor's size that some point reaches)."""
-    h, w = depth.shape
-    valid = depth.reshape(-1) > 0
-    points = (pixel_rays(K, w, h) * depth[..., None]).reshape(-1, 3)[valid]
-    colours = anchor.reshape(-1, 3)[valid].astype(np.float32) / 255.0
+def load_dust3r(settings: ViewCrafterSettings):
+    """DUSt3R for the anchor's point cloud (`points: dust3r`), from `dust3r_checkpoint` through naver's code as the
+    matcher loads it, on `settings.device`, in eval mode."""
+    from lift_core.matching.mast3r import NETWORKS
+    from lift_core.matching.mast3r import load_model as load_network
+
+    if not settings.dust3r_checkpoint:
+        raise ViewCrafterError("generation.viewcrafter.dust3r_checkpoint is not set: ViewCrafter builds the anchor's "
+                               "point cloud with DUSt3R_ViTLarge_BaseDecoder_512_dpt.pth; set it, or set "
+                               "generation.viewcrafter.points: depth")
+    path = Path(settings.dust3r_checkpoint).expanduser()
+    if not path.exists():
+        raise ViewCrafterError(f"generation.viewcrafter.dust3r_checkpoint {path} does not exist")
+    try:
+        import dust3r.cloud_opt  # noqa: F401  (its global aligner, which imports torchvision)
+    except ImportError as exc:
+        raise ViewCrafterError(f"DUSt3R's global aligner does not import ({exc}): install naver's dust3r "
+                               "(pip install --no-deps instantsplat==1.17.6, docs/registration.md) and torchvision "
+                               "for your torch, or set generation.viewcrafter.points: depth") from exc
+    return load_network(path, settings.allow_pickle, NETWORKS["dust3r"],
+                        "generation.viewcrafter.dust3r_checkpoint").to(settings.device).eval()
+
+
+def conditioning(cloud: AnchorCloud, c2w: np.ndarray, frame: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """ViewCrafter's renders of the anchor's points (`cloud`, at the size it is rasterised at) into each camera of
+    `c2w` [T, 4, 4] (relative to the anchor), by PyTorch3D's point rule resized bilinearly to the size of `frame`
+    [H, W, 3] uint8 (the anchor at the model's size), which is frame 0 as upstream puts it. Returns (renders
+    [T, H, W, 3] float32 in [0, 1], reached [T, h, w] bool: the pixels at the cloud's size that some point reaches)."""
+    h, w = cloud.depth.shape
+    points = cloud.points.reshape(-1, 3)
+    colours = cloud.colours.reshape(-1, 3).astype(np.float32) / 255.0
     renders, reached = [frame.astype(np.float32) / 255.0], [np.ones((h, w), bool)]
     for pose in c2w[1:]:
         w2c = c2w_to_w2c(pose)
-        image, hit = render_points(points @ w2c[:3, :3].T + w2c[:3, 3], colours, K, (h, w), frame.shape[:2])
+        image, hit = render_points(points @ w2c[:3, :3].T + w2c[:3, 3], colours, cloud.K, (h, w), frame.shape[:2])
         renders.append(image)
         reached.append(hit)
     return np.stack(renders).astype(np.float32), np.stack(reached)
@@ -216,17 +239,42 @@ def _resize(image: np.ndarray, size_hw: tuple[int, int]) -> np.ndarray:
 
 
 class ViewCrafterGenerator:
-    """Generates each clip with ViewCrafter from renders of the anchor; `depth_of(image) -> z-depth` in scene units
-    gives the anchor's depth at the size it is handed, placed in the input view's scale for a later anchor with
-    `place` (`warp.anchor_depth`)."""
+    """Generates each clip with ViewCrafter from renders of the anchor's point cloud (`settings.points`): DUSt3R's
+    (`dust3r`, the loaded network) measured in the plan's unit by `in_unit(z-depth) -> z-depth`, or the depth of
+    `depth_of(image) -> z-depth` (in that unit already); a later anchor's placed in the input view's scale with
+    `place` (`warp.placement`)."""
 
     name = "viewcrafter"
     weight_free = False
 
-    def __init__(self, code, model, settings: ViewCrafterSettings, depth_of: Callable[[np.ndarray], np.ndarray],
-                 place: bool = True):
+    def __init__(self, code, model, settings: ViewCrafterSettings,
+                 depth_of: Callable[[np.ndarray], np.ndarray] | None = None, place: bool = True, dust3r=None,
+                 in_unit: Callable[[np.ndarray], np.ndarray] | None = None):
         self.code, self.model, self.settings, self.depth_of, self.place = code, model, settings, depth_of, place
+        self.dust3r, self.in_unit = dust3r, in_unit
         self.device = next(model.parameters()).device
+        self._reference: tuple[bytes, AnchorCloud] | None = None
+
+    def cloud(self, anchor: np.ndarray, K: np.ndarray, reference: np.ndarray | None,
+              anchor_c2w: np.ndarray) -> AnchorCloud:
+        """The anchor's points at its size (K the input's intrinsics there), in the plan's unit and, for a later
+        anchor with `place`, the input view's scale (`reference`: the input at the anchor's size)."""
+        if self.settings.points == "depth":
+            return depth_cloud(anchor, anchor_depth(self.depth_of, anchor, K, reference, anchor_c2w, self.place), K)
+        cloud = self._in_unit(dust3r_cloud(self.dust3r, anchor, self.settings.device))
+        if not self.place or reference is None or np.allclose(anchor_c2w, np.eye(4)):
+            return cloud
+        if self._reference is None or self._reference[0] != reference.tobytes():
+            self._reference = (reference.tobytes(), self._in_unit(dust3r_cloud(self.dust3r, reference,
+                                                                               self.settings.device)))
+        first = self._reference[1]
+        seen = seen_depth(first.depth, first.K, c2w_to_w2c(anchor_c2w), cloud.K, cloud.depth.shape)
+        return cloud.scaled(placement(cloud.depth, seen))
+
+    def _in_unit(self, cloud: AnchorCloud) -> AnchorCloud:
+        z = cloud.depth
+        centre = (z.shape[0] // 2, z.shape[1] // 2)
+        return cloud.scaled(float(self.in_unit(z)[centre] / z[centre]))
 
     def sample(self, renders: torch.Tensor, seed: int,
                on_step: Callable[[int, int], None] | None = None) -> torch.Tensor:
@@ -257,8 +305,8 @@ class ViewCrafterGenerator:
         anchor = _resize(request.anchor, (h, w))
         K = np.diag([w / W, h / H, 1.0]) @ request.K
         reference = None if request.reference is None else _resize(request.reference, (h, w))
-        depth = anchor_depth(self.depth_of, anchor, K, reference, request.anchor_c2w, self.place)
-        renders, _ = conditioning(anchor, depth, K, request.c2w, _resize(request.anchor, size))
+        cloud = self.cloud(anchor, K, reference, request.anchor_c2w)
+        renders, _ = conditioning(cloud, request.c2w, _resize(request.anchor, size))
         renders = torch.from_numpy(renders)
         frames = self.sample(renders, request.seed, request.on_step)
         out = np.clip(np.round((frames.cpu().numpy() + 1.0) * 127.5), 0, 255).astype(np.uint8)

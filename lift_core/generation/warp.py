@@ -16,17 +16,18 @@ from lift_core.cameras import c2w_to_w2c, pixel_rays
 from lift_core.generation.base import ClipRequest
 
 
-def _seen_from(depth: np.ndarray, K: np.ndarray, src_to_dst: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """(the flat indices [M] of the pixels of z-depth `depth` [H, W] (0 = invalid) whose points lie in front of a
-    camera `src_to_dst` [4, 4] away (the same K); those points' z there [M]; their continuous pixel index there
-    [M, 2], centres at integers)."""
+def _seen_from(depth: np.ndarray, K: np.ndarray, src_to_dst: np.ndarray, K_dst: np.ndarray | None = None
+               ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(the flat indices [M] of the pixels of z-depth `depth` [H, W] (0 = invalid; intrinsics K) whose points lie in
+    front of a camera `src_to_dst` [4, 4] away (intrinsics K_dst, default K); those points' z there [M]; their
+    continuous pixel index there [M, 2], centres at integers)."""
     H, W = depth.shape
     index = np.flatnonzero(depth.reshape(-1) > 0)
     cam = (pixel_rays(K, W, H).reshape(-1, 3)[index] * depth.reshape(-1, 1)[index]) @ src_to_dst[:3, :3].T \
         + src_to_dst[:3, 3]
     front = cam[:, 2] > 1e-6
     index, cam = index[front], cam[front]
-    return index, cam[:, 2], (cam @ K.T)[:, :2] / cam[:, 2:3] - 0.5
+    return index, cam[:, 2], (cam @ (K if K_dst is None else K_dst).T)[:, :2] / cam[:, 2:3] - 0.5
 
 
 def forward_splat(image: np.ndarray, depth: np.ndarray, K: np.ndarray, src_to_dst: np.ndarray,
@@ -68,11 +69,13 @@ def forward_splat(image: np.ndarray, depth: np.ndarray, K: np.ndarray, src_to_ds
 MIN_SEEN = 0.01        # the share of a later anchor's pixels the input view's points must cover to place its depth
 
 
-def seen_depth(depth: np.ndarray, K: np.ndarray, src_to_dst: np.ndarray) -> np.ndarray:
-    """The z-depth [H, W] float32, in a camera `src_to_dst` [4, 4] away (the same K), of the points of z-depth `depth`
-    [H, W] (0 = invalid): the nearest point landing on each pixel, 0 where none does."""
-    H, W = depth.shape
-    _, z, uv = _seen_from(depth, K, src_to_dst)
+def seen_depth(depth: np.ndarray, K: np.ndarray, src_to_dst: np.ndarray, K_dst: np.ndarray | None = None,
+               size_hw: tuple[int, int] | None = None) -> np.ndarray:
+    """The z-depth [h, w] float32, in a camera `src_to_dst` [4, 4] away (intrinsics K_dst, default K; size `size_hw`,
+    default depth's), of the points of z-depth `depth` [H, W] (0 = invalid; intrinsics K): the nearest point landing
+    on each pixel, 0 where none does."""
+    H, W = depth.shape if size_hw is None else size_hw
+    _, z, uv = _seen_from(depth, K, src_to_dst, K_dst)
     pixel = np.round(uv).astype(np.int64)
     inside = (pixel[:, 0] >= 0) & (pixel[:, 0] < W) & (pixel[:, 1] >= 0) & (pixel[:, 1] < H)
     nearest = np.full(H * W, np.inf)
@@ -80,25 +83,31 @@ def seen_depth(depth: np.ndarray, K: np.ndarray, src_to_dst: np.ndarray) -> np.n
     return np.where(np.isfinite(nearest), nearest, 0.0).reshape(H, W).astype(np.float32)
 
 
-def anchor_depth(depth_of: Callable[[np.ndarray], np.ndarray], anchor: np.ndarray, K: np.ndarray,
-                 reference: np.ndarray | None, anchor_c2w: np.ndarray, place: bool) -> np.ndarray:
-    """The anchor's z-depth [H, W] float32 in the plan's units. `depth_of(image)` gives an image's depth at some
-    scale of its own (the depth stage's, its median the preset's `warp_median_depth`), and that is the input view's
-    (and every anchor's without `place`). With `place`, a later anchor (`anchor_c2w`, its pose relative to the input
-    view, not the identity) keeps the input's scale: its depth is scaled by the median ratio, over the pixels both
-    cover, to the depth of the input view's points (`reference`, the input at the anchor's size, camera K) seen from
-    its camera, so that every clip renders in the scale the plan's poses are in. Raise ValueError when those points
-    cover under MIN_SEEN of the anchor."""
-    depth = np.asarray(depth_of(anchor), dtype=np.float32)
-    if not place or reference is None or np.allclose(anchor_c2w, np.eye(4)):
-        return depth
-    seen = seen_depth(np.asarray(depth_of(reference), dtype=np.float32), K, c2w_to_w2c(anchor_c2w))
+def placement(depth: np.ndarray, seen: np.ndarray) -> float:
+    """The factor that puts a later anchor's z-depth [H, W] in the input view's scale: the median ratio, over the
+    pixels both cover, to `seen` [H, W], the input view's points seen from the anchor's camera (`seen_depth`). Raise
+    ValueError when those points cover under MIN_SEEN of the anchor."""
     both = (seen > 0) & (depth > 0)
     if both.mean() < MIN_SEEN:
         raise ValueError(f"the input view's points cover {both.mean():.1%} of a later anchor (under "
                          f"{MIN_SEEN:.0%}): its depth cannot be placed in the input's scale; set "
                          "generation.anchor_depth: median")
-    return (depth * np.median(seen[both] / depth[both])).astype(np.float32)
+    return float(np.median(seen[both] / depth[both]))
+
+
+def anchor_depth(depth_of: Callable[[np.ndarray], np.ndarray], anchor: np.ndarray, K: np.ndarray,
+                 reference: np.ndarray | None, anchor_c2w: np.ndarray, place: bool) -> np.ndarray:
+    """The anchor's z-depth [H, W] float32 in the plan's units. `depth_of(image)` gives an image's depth at some
+    scale of its own (the depth stage's, in the preset's `generation.depth_unit`), and that is the input view's
+    (and every anchor's without `place`). With `place`, a later anchor (`anchor_c2w`, its pose relative to the input
+    view, not the identity) keeps the input's scale (`placement`: the input view's points, `reference` the input at
+    the anchor's size, camera K, seen from its camera), so that every clip renders in the scale the plan's poses are
+    in."""
+    depth = np.asarray(depth_of(anchor), dtype=np.float32)
+    if not place or reference is None or np.allclose(anchor_c2w, np.eye(4)):
+        return depth
+    seen = seen_depth(np.asarray(depth_of(reference), dtype=np.float32), K, c2w_to_w2c(anchor_c2w))
+    return (depth * placement(depth, seen)).astype(np.float32)
 
 
 class WarpGenerator:

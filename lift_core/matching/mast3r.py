@@ -107,8 +107,10 @@ def model_arguments(constructor: str, class_name: str = "AsymmetricMASt3R") -> d
     return kwargs
 
 
-def load_model(path: Path, allow_pickle: bool, network: Network = NETWORKS["mast3r"]):
-    """Return the `network` of a released `.pth` file or a Hugging Face model folder (see module docstring)."""
+def load_model(path: Path, allow_pickle: bool, network: Network = NETWORKS["mast3r"],
+               setting: str = "matching.checkpoint"):
+    """Return the `network` of a released `.pth` file or a Hugging Face model folder (see module docstring); messages
+    name the file as `setting` (and its pickle permission as the `allow_pickle` beside it)."""
     import argparse
     import importlib
 
@@ -120,7 +122,7 @@ def load_model(path: Path, allow_pickle: bool, network: Network = NETWORKS["mast
         raise MatchingError(network.install_hint()) from None
     if path.is_dir():
         return model_class.from_pretrained(str(path))
-    ckpt = load_checkpoint(path, "matching.checkpoint", allow_pickle, "matching.allow_pickle",
+    ckpt = load_checkpoint(path, setting, allow_pickle, setting.rsplit(".", 1)[0] + ".allow_pickle",
                            safe=[argparse.Namespace])     # the model's arguments, as the released .pth hold them
     if not (isinstance(ckpt, dict) and "model" in ckpt and hasattr(ckpt.get("args"), "model")):
         raise MatchingError(f"{path} is not a {network.label} checkpoint: expected {{'args': Namespace(model=...), "

@@ -1,6 +1,7 @@
 """What the `viewcrafter` backend's conditioning renders hold, on a synthetic scene: for every frame of every clip of a
 config's plan, the share of pixels its points reach (ViewCrafter's point rule at DUSt3R's 288 x 512,
-`viewcrafter.conditioning`), and at frames 12 and 24 the PSNR of the reached pixels against the true view.
+`viewcrafter.conditioning` with `points: depth`), and at frames 12 and 24 the PSNR of the reached pixels against the
+true view.
 
 Each anchor's depth is the scene's true depth in the plan's unit as the backend measures it (`generation.depth_unit`:
 median `warp_median_depth`, or the input view's centre pixel at 1); a second-level anchor is the true view at the end
@@ -17,6 +18,7 @@ import time
 import numpy as np
 
 from lift_core.config import RenderSettings, SceneSettings, load_config, with_overrides
+from lift_core.generation.anchor_cloud import depth_cloud
 from lift_core.generation.viewcrafter import MODELS, conditioning
 from lift_core.synthetic import default_intrinsics, make_scene, render
 from lift_core.trajectory import plan_trajectory
@@ -50,7 +52,7 @@ def main() -> None:
         anchor_c2w[:3, 3] *= scale
         anchor = first if clip.anchor == 0 else render(scene, anchor_c2w, K, settings)
         c2w = plan.clip_c2w(clip)
-        renders, reached = conditioning(anchor.rgb, anchor.depth / scale, K, c2w, anchor.rgb)
+        renders, reached = conditioning(depth_cloud(anchor.rgb, anchor.depth / scale, K), c2w, anchor.rgb)
         share = reached.reshape(len(c2w), -1).mean(axis=1)
         worst = int(np.argmin(share))
         if share[worst] < least[0]:

@@ -10,9 +10,10 @@ STEP is one of:
 - `mast3r`: the official plan's 240 chain pairs, symmetrized as the preset does (480 inferences), at 448 px;
 - `dust3r`: the same pairs through the `dust3r` matching backend at DUSt3R's 512 px (the network ViewCrafter builds
   its conditioning point cloud with);
-- `viewcrafter`: one clip of the official plan (the right orbit) at the release's 25 frames and 576 x 1024, with the
-  `paper-viewcrafter` preset's ViewCrafter settings (DDIM 50 steps, guidance 7.5, float16 autocast), conditioned on
-  the bundled photo's renders;
+- `viewcrafter`: one clip of the `paper-viewcrafter` plan (the right orbit) at the release's 25 frames and 576 x
+  1024, with that preset's ViewCrafter settings (DDIM 50 steps, guidance 7.5, float16 autocast), conditioned on
+  renders of the bundled photo's DUSt3R point cloud (300 alignment iterations at 288 x 512; random DUSt3R weights
+  have their points bent onto a camera's rays, `tests.upstream.points_onto_rays`);
 - `depth`: Depth Anything V2 (vitl) on the plan's 241 views at the preset's input size;
 - `training`: the `paper` preset's training settings (gsplat) on a synthetic scene's views, for a time budget.
 
@@ -197,14 +198,15 @@ def step_pairwise(args) -> dict:
 
 
 def step_viewcrafter(args) -> dict:
+    from lift_core.depth.calibration import relative_depth
     from lift_core.generation.base import clip_request
-    from lift_core.generation.viewcrafter import ViewCrafterGenerator, load_model
+    from lift_core.generation.viewcrafter import ViewCrafterGenerator, load_dust3r, load_model
 
-    settings = load_config("paper-viewcrafter").generation.viewcrafter.model_copy(update={"device": args.device})
+    preset = load_config("paper-viewcrafter")
+    settings = preset.generation.viewcrafter.model_copy(update={"device": args.device})
     absent = missing("LIFT3D_VIEWCRAFTER_CKPT", "LIFT3D_VIEWCRAFTER_CODE")
     frames = 25 if settings.model != "ViewCrafter_16" else 16
-    trajectory = TrajectorySettings.model_validate({"preset": "official", "frames_per_clip": frames})
-    plan = plan_trajectory(trajectory)
+    plan = plan_trajectory(preset.trajectory.model_copy(update={"frames_per_clip": frames}))
     width, height = (128, 64) if args.tiny else (1024, 576)
     with tempfile.TemporaryDirectory() as tmp:
         start = time.perf_counter()
@@ -225,12 +227,36 @@ def step_viewcrafter(args) -> dict:
             settings = settings.model_copy(update={"code_dir": os.environ["LIFT3D_VIEWCRAFTER_CODE"],
                                                    "checkpoint": os.environ["LIFT3D_VIEWCRAFTER_CKPT"]})
         code, model = load_model(settings)
+        # The anchor's cloud as the preset builds it: DUSt3R (LIFT3D_DUST3R_CKPT, or random weights of the release).
+        dust3r_absent = missing("LIFT3D_DUST3R_CKPT")
+        from tests.upstream import import_upstream
+
+        import_upstream("dust3r.cloud_opt")              # a stand-in for torchvision where it does not import
+        if dust3r_absent:
+            from lift_core.matching.mast3r import NETWORKS, model_arguments
+
+            _, _, large, small = PAIRWISE["dust3r"]
+            torch.manual_seed(0)
+            network = getattr(import_upstream("dust3r.model"), NETWORKS["dust3r"].class_name)
+            dust3r_path = Path(tmp) / "dust3r_random.pth"
+            constructor = small if args.tiny else large
+            torch.save({"args": argparse.Namespace(model=constructor),
+                        "model": network(**model_arguments(constructor, NETWORKS["dust3r"].class_name)).state_dict()},
+                       dust3r_path)
+        else:
+            dust3r_path = Path(os.environ["LIFT3D_DUST3R_CKPT"])
+        settings = settings.model_copy(update={"dust3r_checkpoint": str(dust3r_path)})
+        dust3r = load_dust3r(settings)
+        if dust3r_absent:
+            from tests.upstream import points_onto_rays
+
+            points_onto_rays(dust3r, focal=0.8 * width / 2)
         synchronize(args.device)
         loaded = time.perf_counter()
     anchor = photo(width, height)
     K = np.array([[0.8 * width, 0, width / 2], [0, 0.8 * width, height / 2], [0, 0, 1]])
-    generator = ViewCrafterGenerator(code, model, settings,
-                                     depth_of=lambda image: np.full(image.shape[:2], 1.0, np.float32))
+    generator = ViewCrafterGenerator(code, model, settings, dust3r=dust3r,
+                                     in_unit=lambda z: relative_depth(z, "depth", preset.generation.depth_unit))
     if args.tiny:           # the tiny model renders at a tiny size in place of the release's
         import lift_core.generation.viewcrafter as vc
 
@@ -238,7 +264,8 @@ def step_viewcrafter(args) -> dict:
         vc.points_size = lambda _: (height // 2, width // 2)
     out = generator.generate(clip_request(plan, plan.clip("right"), anchor, K, seed=42))
     synchronize(args.device)
-    return {"weights": "random" if absent else "real", "missing": absent, "frames": list(out.shape),
+    return {"weights": "random" if absent else "real", "dust3r_weights": "random" if dust3r_absent else "real",
+            "missing": absent + dust3r_absent, "frames": list(out.shape),
             "model": settings.model, "steps": settings.steps, "load_seconds": round(loaded - start, 1),
             "clip_seconds": round(time.perf_counter() - loaded, 1), "max_memory_gib": memory_gib(args.device),
             "mean_abs_change": round(float(np.abs(out[-1].astype(int) - out[0]).mean()), 2)}
