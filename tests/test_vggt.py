@@ -16,6 +16,7 @@ from lift_core.config import AlignmentSettings, DepthSettings, MatchingSettings,
 from lift_core.evaluation.registration import registration_errors, synthetic_source
 from lift_core.matching import MatchingError, frame_chunks, run_multiview_matcher
 from lift_core.matching import vggt as V
+from lift_core.matching.base import sample_on_grid
 from lift_core.matching.oracle import OracleMatcher
 from lift_core.pipeline import calibrate_views
 from tests.upstream import import_upstream, tiny_vggt
@@ -159,11 +160,22 @@ def test_tiny_vggt_end_to_end_into_calibration(scene, tiny, small_input):
         assert c.pts.shape == (len(c.frames), 32, 32, 3) and c.conf.shape == (len(c.frames), 32, 32)
         assert np.isfinite(c.pts).all() and (c.pts[..., 2] > 0).all() and (c.conf > 0).all()
         np.testing.assert_allclose(np.linalg.det(c.c2w[:, :3, :3]), 1.0, atol=1e-6)
-    # The same network, called directly on upstream's preprocessing, gives the chunk's first camera.
-    with torch.no_grad():
-        pred = tiny(torch.from_numpy(V.prepare_frames(images[:8])))
-    w2c, _ = V.pose_encoding_to_cameras(pred["pose_enc"][0].numpy(), (224, 224))
-    np.testing.assert_allclose(np.linalg.inv(chunks[0].c2w[0])[:3], w2c[0], atol=1e-5)
+    # Meta's own decoding on the same network's output (vggt.utils.pose_enc.pose_encoding_to_extri_intri, then
+    # vggt.utils.geometry.unproject_depth_map_to_point_map, as its README's recipe): every frame's camera, and its
+    # world points sampled onto the chunk's grid, are the chunk's.
+    pose_enc, geometry = import_upstream("vggt.utils.pose_enc"), import_upstream("vggt.utils.geometry")
+    frames = V.prepare_frames(images)
+    for c in chunks:
+        with torch.no_grad():
+            pred = tiny(torch.from_numpy(frames[list(c.frames)]))
+        extrinsics, intrinsics = pose_enc.pose_encoding_to_extri_intri(pred["pose_enc"], image_size_hw=(224, 224))
+        np.testing.assert_allclose(np.linalg.inv(c.c2w)[:, :3], extrinsics[0].double().numpy(), atol=1e-5)
+        world = geometry.unproject_depth_map_to_point_map(pred["depth"][0], extrinsics[0], intrinsics[0])
+        for n in range(len(c.frames)):
+            theirs, inside = sample_on_grid(world[n], (224 / 64, 224 / 64), (0, 0), (64, 64), (32, 32))
+            ours = c.pts[n] @ c.c2w[n, :3, :3].T + c.c2w[n, :3, 3]
+            assert inside.all()
+            np.testing.assert_allclose(ours, theirs, rtol=1e-4, atol=1e-5)
 
     reg = register_chunks(images, chunks, AlignmentSettings(min_conf=0.0))
     np.testing.assert_allclose(reg.c2w[0], np.eye(4), atol=1e-9)

@@ -10,7 +10,8 @@ What the network sees and what comes out follow upstream (`vggt.utils.load_fn.lo
 - `pose_enc` [9] = (translation, quaternion x y z w, fov_h, fov_w) of the OpenCV world-to-camera pose, the world
   being the chunk's first frame; intrinsics have the principal point at (W / 2, H / 2) of the network's image, and
   depth is unprojected at integer pixel coordinates, as `vggt.utils.geometry.unproject_depth_map_to_point_map` does.
-  The conversion is this module's own (`pose_encoding_to_cameras`), held to upstream's in the tests;
+  The conversion is this module's own (`pose_encoding_to_cameras`), held to upstream's in the tests, and a whole
+  chunk's cameras and points to Meta's `pose_encoding_to_extri_intri` and `unproject_depth_map_to_point_map`;
 - the depth branch gives the points (upstream's README finds depth + cameras more accurate than the point head, which
   is not built), and the depth confidence `1 + exp(x)` is mapped as MASt3R's: its log, 0 at or below
   `matching.min_conf` (null: log 3);
