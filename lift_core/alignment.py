@@ -252,6 +252,14 @@ def _depth_in_camera(world_pts: np.ndarray, c2w: np.ndarray) -> np.ndarray:
 
 # --- global alignment --------------------------------------------------------------------------------------------
 
+def alignment_weights(conf: np.ndarray, min_conf: float) -> np.ndarray:
+    """The weight of each point in the global alignment's loss: its confidence (the matcher's: for MASt3R, DUSt3R and
+    VGGT the log of the raw confidence, the space dust3r's PointCloudOptimizer weights in), 0 at or below
+    `min_conf`. With `alignment.min_conf: 0` and `matching.min_conf: 0` every point keeps its log confidence, which
+    is dust3r's own weighting (its `conf_trf` 'log', no threshold in its loss)."""
+    return (conf * (conf > min_conf)).astype(conf.dtype)
+
+
 def global_alignment(pairs: list[PairPointmaps], c2w0: np.ndarray, depth0: np.ndarray, sims0, K: np.ndarray,
                      settings: AlignmentSettings, on_iteration: Callable[[int, int], None] | None = None
                      ) -> tuple[np.ndarray, np.ndarray, dict]:
@@ -291,8 +299,8 @@ def global_alignment(pairs: list[PairPointmaps], c2w0: np.ndarray, depth0: np.nd
     idx_j = torch.tensor([p.j for p in pairs])
     P_i = torch.tensor(np.stack([p.pts_i for p in pairs]), dtype=dtype)
     P_j = torch.tensor(np.stack([p.pts_j_in_i for p in pairs]), dtype=dtype)
-    C_i = torch.tensor(np.stack([p.conf_i * (p.conf_i > settings.min_conf) for p in pairs]), dtype=dtype)
-    C_j = torch.tensor(np.stack([p.conf_j * (p.conf_j > settings.min_conf) for p in pairs]), dtype=dtype)
+    C_i = torch.tensor(np.stack([alignment_weights(p.conf_i, settings.min_conf) for p in pairs]), dtype=dtype)
+    C_j = torch.tensor(np.stack([alignment_weights(p.conf_j, settings.min_conf) for p in pairs]), dtype=dtype)
     C_i = C_i * torch.as_tensor(valid0, dtype=dtype)[idx_i]
     C_j = C_j * torch.as_tensor(valid0, dtype=dtype)[idx_j]
     total = (C_i.sum() + C_j.sum()).clamp_min(1e-12)  # loss: mean relative point disagreement

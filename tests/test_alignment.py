@@ -124,3 +124,24 @@ def test_disconnected_pairs_and_bad_input_are_clear_errors(oracle_scene):
         run_matcher(matcher, images[:4], [(0, 7)])
     with pytest.raises(MatchingError, match="different sizes"):
         run_matcher(matcher, [images[0], images[1][:64]], [(0, 1)])
+
+
+@pytest.mark.upstream
+def test_with_both_thresholds_at_zero_every_point_weighs_its_log_confidence_as_in_dust3rs_optimiser():
+    import torch
+
+    from lift_core.alignment import alignment_weights
+    from lift_core.config import MatchingSettings
+    from lift_core.matching.base import default_min_conf, log_confidence
+    from tests.upstream import import_upstream
+
+    # dust3r's PointCloudOptimizer weights its loss by get_conf_trf("log") of the raw confidence 1 + exp(x).
+    dust3r_weight = import_upstream("dust3r.cloud_opt.commons").get_conf_trf("log")
+    raw = 1.0 + np.exp(np.random.default_rng(0).normal(0.0, 1.5, size=(4, 8, 8))).astype(np.float32)
+    upstream = dust3r_weight(torch.from_numpy(raw)).numpy()
+    np.testing.assert_allclose(alignment_weights(log_confidence(raw, 0.0), 0.0), upstream, rtol=1e-6)
+    # The defaults instead leave out what upstream's min_conf_thr = 3 masks (and below alignment.min_conf).
+    assert MatchingSettings().min_conf is None and AlignmentSettings().min_conf == pytest.approx(0.2)
+    weights = alignment_weights(log_confidence(raw, default_min_conf()), AlignmentSettings().min_conf)
+    np.testing.assert_allclose(weights, np.where(raw > 3.0, upstream, 0.0), rtol=1e-6)
+    assert 0 < (weights == 0).mean() < 1
