@@ -262,11 +262,68 @@ def motionctrl_inference_script():
 
 # --- networks at their published sizes, without memory -----------------------------------------------------------
 
+class _InertType(type):
+    def __getattr__(cls, name: str):
+        if name.startswith("__"):
+            raise AttributeError(name)
+        return cls
+
+
+class _Inert(metaclass=_InertType):
+    """A stand-in value: built from anything, called with anything, every attribute another stand-in (what
+    open_clip's `image_transform` builds from torchvision's transforms, and the tests never run)."""
+
+    def __init__(self, *args, **kwargs):
+        pass
+
+    def __call__(self, *args, **kwargs):
+        return self
+
+    def __getattr__(self, name: str):
+        if name.startswith("__"):
+            raise AttributeError(name)
+        return _Inert
+
+
+class _InertModule(types.ModuleType):
+    def __getattr__(self, name: str):
+        if name.startswith("__"):
+            raise AttributeError(name)
+        return _Inert
+
+
+def import_open_clip():
+    """open_clip (the test extra's open_clip_torch==2.17.1, ViewCrafter's pin), skipping or failing when absent.
+    Its transforms module imports torchvision at the top, which does not load beside this torch: where the real one
+    does not import, inert stand-ins take its place for the import only (the tests build models, never transforms)."""
+    if "open_clip" in sys.modules:
+        return sys.modules["open_clip"]
+    if importlib.util.find_spec("open_clip") is None:
+        missing_upstream("open_clip is not installed: pip install --no-deps open_clip_torch==2.17.1 (the README's "
+                         "test command does)")
+    stand_ins = {} if _importable("torchvision") else {
+        name: _InertModule(name) for name in ("torchvision", "torchvision.transforms",
+                                              "torchvision.transforms.functional", "torchvision.ops",
+                                              "torchvision.ops.misc")}
+    for module in stand_ins.values():
+        module.__path__ = []                     # a package, for its submodules above
+    hidden = {name: sys.modules[name] for name in stand_ins if name in sys.modules}
+    sys.modules.update(stand_ins)
+    try:
+        return importlib.import_module("open_clip")
+    finally:
+        for name in stand_ins:
+            sys.modules.pop(name, None)
+        sys.modules.update(hidden)
+
+
 @contextmanager
 def parameters_on_meta():
     """Within the block, every parameter and buffer a module registers moves to the meta device (shapes, no memory,
     no initialisation cost), while the other tensors a constructor makes stay real (a `torch.device("meta")` block
-    breaks constructors that call `torch.linspace(...).item()`). Networks build at their published sizes at once."""
+    breaks constructors that call `torch.linspace(...).item()`), and `Module.to` leaves a module where it is (a
+    constructor that moves its network, as open_clip's `create_model` does, would fail on meta tensors). Networks
+    build at their published sizes at once."""
     import torch
 
     register_parameter, register_buffer = torch.nn.Module.register_parameter, torch.nn.Module.register_buffer
@@ -279,11 +336,16 @@ def parameters_on_meta():
     def buffer(module, name, tensor, persistent=True):
         register_buffer(module, name, None if tensor is None else tensor.to("meta"), persistent)
 
-    torch.nn.Module.register_parameter, torch.nn.Module.register_buffer = parameter, buffer
+    def move(module, *args, **kwargs):        # a module of meta tensors has no data to move: it stays
+        return module
+
+    to = torch.nn.Module.to
+    torch.nn.Module.register_parameter, torch.nn.Module.register_buffer, torch.nn.Module.to = parameter, buffer, move
     try:
         yield
     finally:
         torch.nn.Module.register_parameter, torch.nn.Module.register_buffer = register_parameter, register_buffer
+        torch.nn.Module.to = to
 
 
 # --- ViewCrafter's code from the pinned shared copy ---------------------------------------------------------------
