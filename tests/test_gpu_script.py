@@ -46,3 +46,9 @@ def test_every_step_of_the_gpu_script_runs_on_a_cpu_at_tiny_size(rows, step):
         assert row["missing"] and all(name.startswith("LIFT3D_") for name in row["missing"])
     if step in ("motionctrl", "viewcrafter"):
         assert row["mean_abs_change"] > 1               # the clip's last frame is not its anchor
+    if step != "training":      # each network against itself in float32 on the CPU: here the same pass, so exact
+        assert row["cpu_fp32_max_abs_error"] == 0.0 and row["cpu_fp32_rel_error"] == 0.0
+        if step in ("motionctrl", "viewcrafter"):
+            assert row["cpu_fp32_latents"] == [16, 16]
+        if step == "viewcrafter":
+            assert row["dust3r_cpu_fp32_max_abs_error"] == 0.0 and row["dust3r_weights"] == "random"

@@ -21,7 +21,10 @@ Weights come from the environment: LIFT3D_SVD_DIR and LIFT3D_MOTIONCTRL_CKPT (Mo
 LIFT3D_DUST3R_CKPT, LIFT3D_VIEWCRAFTER_CKPT with LIFT3D_VIEWCRAFTER_CODE (a ViewCrafter clone, its requirements
 installed), LIFT3D_DA2_CKPT. A network whose weights are absent runs with random weights of the same architecture,
 built through the same code (its seconds and memory are the real network's; its outputs mean nothing), and its line
-names the missing variables. ViewCrafter with random weights is built from the pinned copy of its code
+names the missing variables. Each network's line also says how far its output in the step (on the device, in the
+precision the preset runs it in) is from the same network in float32 on the CPU on the same inputs
+(`cpu_fp32_max_abs_error`, `cpu_fp32_rel_error`: the first call replayed; for the two video UNets with their latents
+cut to 16 x 16, `cpu_fp32_latents`, as a float32 CPU pass at the clip's size would take minutes). ViewCrafter with random weights is built from the pinned copy of its code
 ($LIFT3D_SHARED_UPSTREAM/viewcrafter) with stand-ins for its two OpenCLIP encoders, which run once a clip: its
 seconds are the UNet's and VAE's, its memory lacks the encoders' (ViT-H-14, about 4 GB in float32). `--tiny` shrinks
 every network and input so that the script runs on a CPU in seconds (tests/test_gpu_script.py keeps it working).
@@ -36,6 +39,7 @@ import os
 import sys
 import tempfile
 import time
+from contextlib import nullcontext
 from pathlib import Path
 
 import numpy as np
@@ -61,6 +65,110 @@ from tests.published import (  # noqa: E402
 
 def missing(*names: str) -> list[str]:
     return [n for n in names if not os.environ.get(n) or not Path(os.environ[n]).exists()]
+
+
+class FirstCall:
+    """The inputs and output of a network's first call in a step (a forward hook), moved to the CPU, so that a float32
+    CPU copy of the network can be run on the same inputs afterwards (`cpu_float32_error`). `state` (get, put) reads
+    what else the call depended on (MotionCtrl's camera poses, held beside the UNet for the call) and puts it back,
+    on a given device, for a replay."""
+
+    def __init__(self, module: torch.nn.Module, state=None):
+        self.module, self.inputs, self.output, self.state, self.saved = module, None, None, state, None
+        self.handle = module.register_forward_hook(self._record, with_kwargs=True)
+
+    def _record(self, module, args, kwargs, output):
+        self.inputs, self.output = _on_cpu((args, kwargs)), _on_cpu(output)
+        self.saved = None if self.state is None else _on_cpu(self.state[0]())
+        self.handle.remove()
+
+    def restore(self, device, dtype=None) -> None:
+        if self.state is not None:
+            self.state[1](_on(self.saved, device, dtype))
+
+
+def _on_cpu(value):
+    if isinstance(value, torch.Tensor):
+        value = value.detach().cpu()
+        return value.float() if value.is_floating_point() else value
+    if isinstance(value, dict):
+        return {k: _on_cpu(v) for k, v in value.items()}
+    if isinstance(value, (list, tuple)):
+        return type(value)(_on_cpu(v) for v in value)
+    if hasattr(value, "predicted_depth"):               # a transformers output
+        return _on_cpu(value.predicted_depth)
+    return value
+
+
+def _tensors(value) -> list[torch.Tensor]:
+    if isinstance(value, torch.Tensor):
+        return [value] if value.is_floating_point() else []
+    if isinstance(value, dict):
+        return [t for k in sorted(value) for t in _tensors(value[k])]
+    if isinstance(value, (list, tuple)):
+        return [t for v in value for t in _tensors(v)]
+    return []
+
+
+def cpu_float32_error(call: FirstCall) -> dict:
+    """How far the step's first call of its network (on its device, in the precision the preset runs it in) is from
+    the same network in float32 on the CPU on the same inputs: the largest absolute difference over every output
+    tensor, and that over the largest absolute CPU value. The network is moved to the CPU for it (the step is done)."""
+    if call.output is None:
+        return {"cpu_fp32": "not called"}
+    reference = call.module.float().cpu().eval()
+    args, kwargs = call.inputs
+    call.restore("cpu", torch.float32)
+    with torch.no_grad():
+        expected = _on_cpu(reference(*args, **kwargs))
+    got, want = _tensors(call.output), _tensors(expected)
+    if len(got) != len(want) or not want:
+        return {"cpu_fp32": f"outputs differ in number ({len(got)} against {len(want)})"}
+    error = max(float((a - b).abs().max()) for a, b in zip(got, want))
+    scale = max(float(b.abs().max()) for b in want)
+    return {"cpu_fp32_max_abs_error": round(error, 6), "cpu_fp32_rel_error": round(error / max(scale, 1e-12), 6)}
+
+
+def _cropped(value, side: int):
+    """`value` with every floating tensor of 4 or more dimensions (latents) cut to its first `side` x `side` in its
+    last two."""
+    if isinstance(value, torch.Tensor):
+        return value[..., :side, :side].contiguous() if value.is_floating_point() and value.dim() >= 4 else value
+    if isinstance(value, dict):
+        return {k: _cropped(v, side) for k, v in value.items()}
+    if isinstance(value, (list, tuple)):
+        return type(value)(_cropped(v, side) for v in value)
+    return value
+
+
+def _on(value, device, dtype=None):
+    if isinstance(value, torch.Tensor):
+        value = value.to(device)
+        return value.to(dtype) if dtype is not None and value.is_floating_point() else value
+    if isinstance(value, dict):
+        return {k: _on(v, device, dtype) for k, v in value.items()}
+    if isinstance(value, (list, tuple)):
+        return type(value)(_on(v, device, dtype) for v in value)
+    return value
+
+
+def replayed_error(call: FirstCall, autocast: torch.dtype | None, side: int = 16) -> dict:
+    """`cpu_float32_error` for a video UNet, whose float32 CPU pass at the clip's size would take minutes: its first
+    call's inputs, latents cut to `side` x `side`, run once on its device (weights as loaded, under `autocast` as the
+    preset runs it) and once in float32 on the CPU."""
+    if call.output is None:
+        return {"cpu_fp32": "not called"}
+    module = call.module
+    device = next(module.parameters()).device
+    dtype = next(module.parameters()).dtype
+    args, kwargs = _cropped(call.inputs, side)
+    call.restore(device, dtype)
+    with torch.no_grad(), (torch.autocast(device.type, dtype=autocast) if autocast is not None and
+                           device.type == "cuda" else nullcontext()):
+        got = _on_cpu(module(*_on(args, device, dtype), **_on(kwargs, device, dtype)))
+    call.output = got
+    call.inputs = (args, kwargs)
+    return {**cpu_float32_error(call), "cpu_fp32_latents": [side, side]}
 
 
 def memory_gib(device: str) -> float | None:
@@ -136,13 +244,21 @@ def step_motionctrl(args) -> dict:
                                                          "checkpoint": os.environ["LIFT3D_MOTIONCTRL_CKPT"]}))
     synchronize(args.device)
     loaded = time.perf_counter()
+    camera = pipe.unet._motionctrl_camera             # the clip's RT rows, set only while the generator calls
+
+    def put(rt):
+        camera.rt = rt
+
+    first = FirstCall(pipe.unet, state=(lambda: camera.rt, put))
     frames = MotionCtrlGenerator(pipe, settings).generate(
         clip_request(plan, plan.clip("right"), photo(width, height), np.eye(3), seed=42))
     synchronize(args.device)
+    seconds, memory = round(time.perf_counter() - loaded, 1), memory_gib(args.device)
     return {"weights": "random" if absent else "real", "missing": absent, "frames": list(frames.shape),
-            "dtype": str(pipe.unet.dtype), "autocast": str(precision_of(settings).autocast), "steps": settings.steps, "load_seconds": round(loaded - start, 1),
-            "clip_seconds": round(time.perf_counter() - loaded, 1), "max_memory_gib": memory_gib(args.device),
-            "mean_abs_change": round(float(np.abs(frames[-1].astype(int) - frames[0]).mean()), 2)}
+            "dtype": str(pipe.unet.dtype), "autocast": str(precision_of(settings).autocast), "steps": settings.steps,
+            "load_seconds": round(loaded - start, 1), "clip_seconds": seconds, "max_memory_gib": memory,
+            "mean_abs_change": round(float(np.abs(frames[-1].astype(int) - frames[0]).mean()), 2),
+            **replayed_error(first, precision_of(settings).autocast)}
 
 
 # The pairwise networks: their matching settings (the `paper` preset's, DUSt3R's at its 512 model's size), weights
@@ -188,13 +304,15 @@ def step_pairwise(args) -> dict:
         loaded = time.perf_counter()
     H, W = (48, 64) if args.tiny else (576, 1024)
     pairs = pair_graph(settings.pairs, plan.predecessor, settings.symmetrize)
+    first = FirstCall(matcher.model)
     pointmaps = run_matcher(matcher, random_frames(plan.num_views, W, H), pairs)
     synchronize(args.device)
     seconds = time.perf_counter() - loaded
+    memory = memory_gib(args.device)
     return {"weights": "random" if absent else "real", "missing": absent, "views": plan.num_views,
             "pairs": len(pairs), "image_size": size, "pointmap": list(pointmaps[0].conf_i.shape),
             "load_seconds": round(loaded - start, 1), "match_seconds": round(seconds, 1),
-            "seconds_per_pair": round(seconds / len(pairs), 4), "max_memory_gib": memory_gib(args.device)}
+            "seconds_per_pair": round(seconds / len(pairs), 4), "max_memory_gib": memory, **cpu_float32_error(first)}
 
 
 def step_viewcrafter(args) -> dict:
@@ -262,13 +380,17 @@ def step_viewcrafter(args) -> dict:
 
         vc.render_size = lambda _: (height, width)
         vc.points_size = lambda _: (height // 2, width // 2)
+    unet, dust3r_call = FirstCall(model.model.diffusion_model), FirstCall(dust3r)
     out = generator.generate(clip_request(plan, plan.clip("right"), anchor, K, seed=42))
     synchronize(args.device)
+    seconds, memory = round(time.perf_counter() - loaded, 1), memory_gib(args.device)
     return {"weights": "random" if absent else "real", "dust3r_weights": "random" if dust3r_absent else "real",
             "missing": absent + dust3r_absent, "frames": list(out.shape),
             "model": settings.model, "steps": settings.steps, "load_seconds": round(loaded - start, 1),
-            "clip_seconds": round(time.perf_counter() - loaded, 1), "max_memory_gib": memory_gib(args.device),
-            "mean_abs_change": round(float(np.abs(out[-1].astype(int) - out[0]).mean()), 2)}
+            "clip_seconds": seconds, "max_memory_gib": memory,
+            "mean_abs_change": round(float(np.abs(out[-1].astype(int) - out[0]).mean()), 2),
+            **replayed_error(unet, torch.float16),
+            **{f"dust3r_{k}": v for k, v in cpu_float32_error(dust3r_call).items()}}
 
 
 def step_depth(args) -> dict:
@@ -297,13 +419,15 @@ def step_depth(args) -> dict:
     synchronize(args.device)
     loaded = time.perf_counter()
     H, W = (45, 80) if args.tiny else (576, 1024)
+    first = FirstCall(estimator.model)
     for frame in random_frames(views, W, H):
         out = estimator.estimate(frame)
     synchronize(args.device)
     seconds = time.perf_counter() - loaded
+    memory = memory_gib(args.device)
     return {"weights": "random" if absent else "real", "missing": absent, "views": views, "map": list(out.map.shape),
             "load_seconds": round(loaded - start, 1), "seconds": round(seconds, 1),
-            "seconds_per_view": round(seconds / views, 4), "max_memory_gib": memory_gib(args.device)}
+            "seconds_per_view": round(seconds / views, 4), "max_memory_gib": memory, **cpu_float32_error(first)}
 
 
 def step_training(args) -> dict:
