@@ -193,13 +193,17 @@ def test_viewcrafters_setup_renderer_uses_this_radius_points_per_pixel_and_compo
     assert compositor == ("alpha", {})                    # no background colour: composited over black
 
 
-def test_pytorch3ds_own_renderer_gives_the_same_image_where_it_is_installed():
+@pytest.mark.parametrize("size", [(12, 20), (16, 10)], ids=["wide", "tall"])
+@pytest.mark.parametrize("camera", list(CAMERAS))
+@pytest.mark.parametrize("radius, per_pixel", [(0.3, 4), (pr.RADIUS_NDC, pr.POINTS_PER_PIXEL)])
+def test_pytorch3ds_own_renderer_gives_the_same_points_and_image_where_it_is_installed(size, camera, radius,
+                                                                                      per_pixel):
     p3d = pytest.importorskip("pytorch3d.renderer", reason="PyTorch3D is not installed (it builds from source only)")
     from pytorch3d.structures import Pointclouds
 
-    H, W = 12, 20
+    H, W = size
     pts, colours, K = two_planes(H, W)
-    c2w = CAMERAS["sideways"]
+    c2w = CAMERAS[camera]
     # ViewCrafter's generate_traj_txt: OpenCV c2w to PyTorch3D's (x left, y up) and its w2c in row-vector form.
     c2w_t = torch.from_numpy(c2w).float()[None]
     R = torch.stack([-c2w_t[:, :3, 0], -c2w_t[:, :3, 1], c2w_t[:, :3, 2]], 2)
@@ -207,13 +211,13 @@ def test_pytorch3ds_own_renderer_gives_the_same_image_where_it_is_installed():
     cameras = p3d.PerspectiveCameras(focal_length=torch.tensor([[K[0, 0], K[1, 1]]]).float(),
                                      principal_point=torch.tensor([[K[0, 2], K[1, 2]]]).float(), in_ndc=False,
                                      image_size=((H, W),), R=w2c[:, :3, :3].permute(0, 2, 1), T=w2c[:, :3, 3])
-    renderer = p3d.PointsRenderer(
-        rasterizer=p3d.PointsRasterizer(cameras=cameras, raster_settings=p3d.PointsRasterizationSettings(
-            image_size=(H, W), radius=0.12, points_per_pixel=4, bin_size=0)),
-        compositor=p3d.AlphaCompositor())
-    theirs = renderer(Pointclouds(points=[torch.from_numpy(pts).float()],
-                                  features=[torch.from_numpy(colours).float()]))[0].numpy()
+    rasterizer = p3d.PointsRasterizer(cameras=cameras, raster_settings=p3d.PointsRasterizationSettings(
+        image_size=(H, W), radius=radius, points_per_pixel=per_pixel, bin_size=0))
+    cloud = Pointclouds(points=[torch.from_numpy(pts).float()], features=[torch.from_numpy(colours).float()])
+    their_idx = rasterizer(cloud).idx[0].numpy()
+    theirs = p3d.PointsRenderer(rasterizer=rasterizer, compositor=p3d.AlphaCompositor())(cloud)[0].numpy()
     w2c_cv = c2w_to_w2c(c2w)
     ndc = pr.points_to_ndc(pts @ w2c_cv[:3, :3].T + w2c_cv[:3, 3], K, (H, W))
-    ours = pr.alpha_composite(*pr.rasterize_points(ndc, (H, W), 0.12, 4), colours, 0.12)
-    np.testing.assert_allclose(ours, theirs, atol=1e-4)
+    idx, dist2 = pr.rasterize_points(ndc, (H, W), radius, per_pixel)
+    assert np.array_equal(idx, their_idx)
+    np.testing.assert_allclose(pr.alpha_composite(idx, dist2, colours, radius), theirs, atol=1e-4)
