@@ -168,9 +168,11 @@ def test_under_numbas_workqueue_layer_threads_take_turns_instead_of_aborting_the
 
 READY = """
 import time
+import torch
 from lift_core.splatting import gaussians, native, rasterize
 print("imported", flush=True)
-first = rasterize.prepare_native()
+with torch.no_grad():                    # a process whose first render only scores or renders
+    first = rasterize.prepare_native()
 ready = time.time()
 kernels = (native._forward, native._backward, native._fill, native._sum_entries, native._project_forward,
            native._project_backward, gaussians._grid_knn)
@@ -180,8 +182,9 @@ print(all(k.stats.cache_hits or k.stats.cache_misses for k in kernels), first is
 
 
 def test_prepare_native_readies_every_kernel_once_per_process_taking_its_turn_at_the_cache():
-    """Every kernel (the kNN one too) is loaded or compiled by the first call, and a later call does nothing; while
-    another process holds the kernel cache's lock (compiling), a process's prepare waits for it."""
+    """Every kernel (the kNN one too) is loaded or compiled by the first call, under torch.no_grad too (its
+    warm-up takes a gradient), and a later call does nothing; while another process holds the kernel cache's lock
+    (compiling), a process's prepare waits for it."""
     import fcntl
 
     from lift_core.splatting import native

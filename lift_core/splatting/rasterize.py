@@ -346,7 +346,7 @@ def prepare_native() -> float | None:
         if _PREPARED_DONE:
             return None
         started = time.perf_counter()
-        with _cache_turn(native.cache_dir()):
+        with _cache_turn(native.cache_dir()), torch.enable_grad():      # a first render may be a no_grad one
             f64 = {"dtype": torch.float64}
             viewmat = torch.eye(4, **f64, requires_grad=True)        # the camera's gradient has a kernel of its own
             means = torch.tensor([[0.0, 0.0, 2.0], [0.1, 0.0, 3.0]], **f64, requires_grad=True)
