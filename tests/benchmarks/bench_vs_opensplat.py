@@ -1,8 +1,13 @@
 """The project's CPU 3DGS trainer beside OpenSplat's (pierotofy/OpenSplat, its CPU build) on fountain-P11: the same
 training views at the same size with their true cameras, the same initial points (the project's triangulation,
-`splat_benchmark.triangulated_points`), the same number of iterations, the same held-out views scored the same way
-(`splat_benchmark.score_views` on each trainer's Gaussians, OpenSplat's read from its .ply). Each trainer runs in a
-process of its own under `/usr/bin/time -v`, one after the other: seconds per iteration and peak resident memory.
+`splat_benchmark.triangulated_points`), the same number of iterations, the same held-out views scored by
+`splat_benchmark.score_views` (OpenSplat's Gaussians read from its .ply). Each trainer runs in a process of its own
+under `/usr/bin/time -v`, one after the other: seconds per iteration (the process's wall time over the iterations,
+loading and scoring included) and peak resident memory.
+
+OpenSplat's scores are not comparable yet: its .ply, rendered by the project, scores about 18.5 dB on its own training
+views while its training loss says far better (docs/performance.md), so its frame or conventions do not match the
+project's reader; the row prints them as measured.
 
 OpenSplat is built outside the project's dependencies by tests/benchmarks/build_opensplat.sh. It trains at its own
 defaults otherwise (its SSIM weight, densification schedule and spherical-harmonics degree), with `--num-downscales 0`

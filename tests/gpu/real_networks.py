@@ -87,17 +87,21 @@ class FirstCall:
             self.state[1](_on(self.saved, device, dtype))
 
 
-def _on_cpu(value):
+def _map_tensors(value, fn):
+    """`value` (tensors in dicts, lists and tuples, as networks take and return them) with `fn` applied to each
+    tensor; everything else as it is."""
     if isinstance(value, torch.Tensor):
-        value = value.detach().cpu()
-        return value.float() if value.is_floating_point() else value
+        return fn(value)
     if isinstance(value, dict):
-        return {k: _on_cpu(v) for k, v in value.items()}
+        return {k: _map_tensors(v, fn) for k, v in value.items()}
     if isinstance(value, (list, tuple)):
-        return type(value)(_on_cpu(v) for v in value)
-    if hasattr(value, "predicted_depth"):               # a transformers output
-        return _on_cpu(value.predicted_depth)
+        return type(value)(_map_tensors(v, fn) for v in value)
     return value
+
+
+def _on_cpu(value):
+    """Tensors detached on the CPU, floating ones in float32."""
+    return _map_tensors(value, lambda t: t.detach().cpu().float() if t.is_floating_point() else t.detach().cpu())
 
 
 def _tensors(value) -> list[torch.Tensor]:
@@ -132,24 +136,14 @@ def cpu_float32_error(call: FirstCall) -> dict:
 def _cropped(value, side: int):
     """`value` with every floating tensor of 4 or more dimensions (latents) cut to its first `side` x `side` in its
     last two."""
-    if isinstance(value, torch.Tensor):
-        return value[..., :side, :side].contiguous() if value.is_floating_point() and value.dim() >= 4 else value
-    if isinstance(value, dict):
-        return {k: _cropped(v, side) for k, v in value.items()}
-    if isinstance(value, (list, tuple)):
-        return type(value)(_cropped(v, side) for v in value)
-    return value
+    return _map_tensors(value, lambda t: t[..., :side, :side].contiguous()
+                        if t.is_floating_point() and t.dim() >= 4 else t)
 
 
 def _on(value, device, dtype=None):
-    if isinstance(value, torch.Tensor):
-        value = value.to(device)
-        return value.to(dtype) if dtype is not None and value.is_floating_point() else value
-    if isinstance(value, dict):
-        return {k: _on(v, device, dtype) for k, v in value.items()}
-    if isinstance(value, (list, tuple)):
-        return type(value)(_on(v, device, dtype) for v in value)
-    return value
+    """Tensors on `device`, floating ones in `dtype` when it is given."""
+    return _map_tensors(value, lambda t: t.to(device, dtype) if dtype is not None and t.is_floating_point()
+                        else t.to(device))
 
 
 def replayed_error(call: FirstCall, autocast: torch.dtype | None, side: int = 16) -> dict:
