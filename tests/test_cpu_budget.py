@@ -174,7 +174,7 @@ print("imported", flush=True)
 with torch.no_grad():                    # a process whose first render only scores or renders
     first = rasterize.prepare_native()
 ready = time.time()
-kernels = (native._forward, native._backward, native._fill, native._sum_entries, native._project_forward,
+kernels = (native._forward, native._backward, native._fill, native._project_forward,
            native._project_backward, gaussians._grid_knn)
 print(all(k.stats.cache_hits or k.stats.cache_misses for k in kernels), first is None or first > 0,
       rasterize.prepare_native(), ready)

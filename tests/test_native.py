@@ -108,9 +108,11 @@ def test_a_scene_with_nothing_to_draw_renders_the_background_with_zero_gradients
         assert all(g is None or not g.any() for g in grads), backend
 
 
-def test_the_images_and_every_gradient_are_bit_identical_on_one_thread_and_on_two():
-    """Compositing splits tiles over threads and the per-entry gradients are summed in one fixed order: the thread
-    count changes nothing, not one bit (the awkward scene at 40 x 40 and at 97 x 61, partial tiles)."""
+@pytest.mark.parametrize("dtype", [torch.float64, torch.float32])
+def test_the_images_and_every_gradient_are_bit_identical_on_one_thread_and_on_two(dtype):
+    """Compositing splits tiles over threads, each list entry's gradient is written by its tile alone and the entries
+    are added per Gaussian in one fixed order: the thread count changes nothing, not one bit (the awkward scene at
+    40 x 40 and at 97 x 61, partial tiles)."""
     from tasks.accelerator import cpu_threads
 
     params, viewmat, K = awkward_scene(seed=2)
@@ -118,9 +120,27 @@ def test_the_images_and_every_gradient_are_bit_identical_on_one_thread_and_on_tw
         runs = []
         for threads in (1, 2):
             with cpu_threads(threads):
-                images, grads = outputs_and_grads("native", params, viewmat, K, W, H=H)
+                images, grads = outputs_and_grads("native", params, viewmat, K, W, dtype, H=H)
             runs.append([t.detach() for t in images] + grads)
         assert all(torch.equal(a, b) for a, b in zip(*runs)), (W, H)
+
+
+def test_the_gradient_blocks_change_no_bit_and_bound_the_backwards_rows(monkeypatch):
+    """The backward holds one block of tiles' gradient rows at a time (native.gradient_blocks): a budget of one byte
+    (a block per tile) gives the gradients of the default budget (one block) bit for bit, and the rows a block
+    needs stay within the budget's window plus the longest list."""
+    params, viewmat, K = awkward_scene(seed=4)
+    _, whole = outputs_and_grads("native", params, viewmat, K, 45, torch.float32, H=29)
+    monkeypatch.setattr(native, "GRADIENT_BUDGET_BYTES", 1)
+    _, blocked = outputs_and_grads("native", params, viewmat, K, 45, torch.float32, H=29)
+    assert all(torch.equal(a, b) for a, b in zip(whole, blocked))
+    counts = torch.randint(0, 300, (500,), generator=torch.Generator().manual_seed(0)).numpy()
+    counts[17] = 5000
+    for budget in (1, 40 * 1000, 40 * 10**6):
+        blocks, rows = native.gradient_blocks(counts, 4, budget)
+        sizes = [int(counts[a:b].sum()) for a, b in zip(blocks[:-1], blocks[1:])]
+        assert blocks[0] == 0 and blocks[-1] == len(counts) and (blocks[1:] > blocks[:-1]).all()
+        assert rows == max(sizes) <= max(1, budget // 40) + counts.max()
 
 
 def test_compiled_projection_equals_the_torch_projection_and_its_gradients():
@@ -178,6 +198,21 @@ def test_native_equals_the_torch_backend_in_float32():
     for a, b in zip(ref_out + ref_grads, out + grads):
         assert b.dtype == torch.float32
         torch.testing.assert_close(b, a, rtol=1e-4, atol=1e-4 * float(a.detach().abs().max()))
+
+
+@pytest.mark.parametrize("seed,W,H", [(0, 40, 40), (1, 40, 40), (3, 45, 29), (3, 29, 45)])
+def test_native_in_float32_is_the_dense_float64_reference_to_1e_4_in_images_and_1e_3_in_gradients(seed, W, H):
+    """The compositing's float32 arithmetic (what training runs) against the dense reference in float64: images to a
+    relative 1e-4 and every gradient to 1e-3 (the floors: 1e-6 and 1e-5 of each array's largest value)."""
+    params, viewmat, K = awkward_scene(seed)
+    ref_out, ref_grads = outputs_and_grads("dense", params, viewmat, K, W, H=H)
+    out, grads = outputs_and_grads("native", params, viewmat, K, W, torch.float32, H=H)
+    names = ["rgb", "alpha", "depth", "means", "quats", "scales", "opacities", "colors", "means2d"]
+    for i, (name, a, b) in enumerate(zip(names, ref_out + ref_grads, out + grads)):
+        assert b.dtype == torch.float32
+        rtol, floor = (1e-4, 1e-6) if i < 3 else (1e-3, 1e-5)
+        torch.testing.assert_close(b.detach().double(), a.detach(), rtol=rtol, atol=floor * float(a.detach().abs().max()),
+                                   msg=name)
 
 
 def test_training_with_either_cpu_backend_reaches_the_same_loss():

@@ -1,20 +1,30 @@
 """`native` CPU rasterizer: projection, tile binning and compositing with their gradients as compiled kernels
-(numba), threads over Gaussians and tiles, compositing with early termination at saturated transmittance. The tile
-ranges come from `rasterize.tile_ranges` (shared with the `torch` backend); `bin_tiles` fills each tile's list near
-to far and leaves out the tiles of a Gaussian's range where its alpha stays below 1/255 at every pixel centre (the
-least of d^T conic d over the tile's rectangle, found on its edges), which is exact: compositing would skip the
-Gaussian at each of those pixels. Each tile copies its list's parameters into one contiguous block before its pixels
-read it. The projection's backward gives the camera pose its gradient too (test-pose refinement); only a gradient in K
-sends projection to torch (`rasterize.project`).
+(numba), threads over Gaussians and tiles. The tile ranges come from `rasterize.tile_ranges` (shared with the `torch`
+backend); `bin_tiles` fills each tile's list near to far and leaves out the tiles of a Gaussian's range where its
+alpha stays below 1/255 at every pixel centre (the least of d^T conic d over the tile's rectangle, found on its
+edges), which is exact: compositing would skip the Gaussian at each of those pixels. The projection's backward gives
+the camera pose its gradient too (test-pose refinement); only a gradient in K sends projection to torch
+(`rasterize.project`).
 
 Rules are the torch backend's (module docstring of `rasterize`): alpha = min(0.999, opacity exp(power)) where
 power = -0.5 d^T conic d <= 0, Gaussians with alpha < 1/255 skipped, compositing stopped before the Gaussian that would
-bring the transmittance to 1e-4 or below. Arithmetic is float64 inside the kernels whatever the input's dtype.
+bring the transmittance to 1e-4 or below.
 
-Backward walks each pixel's list back to front from its final transmittance (T_k = T_{k+1} / (1 - alpha_k)), as
+Compositing takes a tile at a time per thread, longest lists first, and walks its list Gaussian by Gaussian; each
+Gaussian visits only the rows of the tile its 1/255 ellipse reaches and, in each row, the chord the ellipse cuts
+(`_ellipse`, `_rows`, `_chord`: float64 bounds widened by a hundredth of a pixel, so no pixel where alpha reaches
+1/255 is left out; the per-pixel test still decides). A tile stops when all its pixels have saturated. The arithmetic
+is the inputs' float32 (float64 for float64 inputs), read in place without copies. The forward keeps per pixel only
+the final transmittance and where its walk stopped.
+
+The backward walks each pixel's list back to front from its final transmittance (T_k = T_{k+1} / (1 - alpha_k)), as
 gsplat's CUDA kernel does: with g_k = dL/dC . c_k + dL/dA + dL/dD z_k and S_k = sum_{j > k} w_j g_j,
-dL/dalpha_k = T_k g_k - S_k / (1 - alpha_k). Gradients are written per list entry (an entry belongs to one tile, so
-threads never share one) and summed per Gaussian. The projection's backward is written out in `_project_backward`.
+dL/dalpha_k = T_k g_k - S_k / (1 - alpha_k). Its memory is bounded independently of the scene: tiles go in blocks
+(`gradient_blocks`, GRADIENT_BUDGET_BYTES of gradient rows each, 64 MiB); the block's tiles write one row of ten
+gradients per list entry in parallel (a row belongs to one tile, so no thread shares one), then the rows are added to
+their Gaussians in list order on one thread. A Gaussian's gradient is therefore the same sum in the same order for
+any thread count and any budget: bit-identical results. The projection's backward is written out in
+`_project_backward` (float64 arithmetic, results in the inputs' dtype).
 
 The kernels compile on a process's first use (`rasterize.prepare_native`) and numba caches them: next to this file when its
 folder is writable, else in the user's cache, or in NUMBA_CACHE_DIR when set (docs/performance.md, "One CPU budget");
@@ -30,7 +40,7 @@ Without numba, `available()` is False and `training.rasterizer: auto` uses the t
 from __future__ import annotations
 
 import threading
-from contextlib import AbstractContextManager, nullcontext
+from contextlib import AbstractContextManager, contextmanager, nullcontext
 
 import numpy as np
 import torch
@@ -43,11 +53,9 @@ except ImportError:                 # the torch backend is used instead (rasteri
 
 from lift_core.splatting.conventions import ALPHA_MAX, ALPHA_MIN, EPS_2D, NEAR, T_MIN
 
-# exp(power) < 1/255 below this, so alpha = opacity * exp(power) < 1/255 whatever the opacity (<= 1): such a
-# Gaussian is skipped without computing the exponential (ln(1/255) = -5.5413).
-POWER_MIN = -5.5414
 _LAUNCH = threading.Lock()          # kernels take turns under numba's workqueue layer (module docstring)
 _THREADSAFE: bool | None = None     # whether numba's threading layer is thread-safe; None until its first launch
+GRADIENT_BUDGET_BYTES = 64 << 20     # the compositing backward's gradient rows per block of tiles (gradient_blocks)
 
 
 def available() -> bool:
@@ -65,6 +73,17 @@ def launching() -> AbstractContextManager:
         except ValueError:          # no parallel kernel has run yet
             return _LAUNCH
     return nullcontext() if _THREADSAFE else _LAUNCH
+
+
+@contextmanager
+def _one_tile_at_a_time():
+    """Threads of the launches inside take the iterations of a parallel loop one at a time (numba's chunk size,
+    a setting of the launching thread), so tiles of uneven cost spread over them."""
+    previous = numba.set_parallel_chunksize(1)
+    try:
+        yield
+    finally:
+        numba.set_parallel_chunksize(previous)
 
 
 def threading_layer() -> str | None:
@@ -97,114 +116,212 @@ def cache_dir() -> str | None:
 
 def compiled_here() -> bool:
     """Whether this process compiled some kernel instead of loading it from numba's cache."""
-    kernels = (_forward, _backward, _fill, _sum_entries, _project_forward, _project_backward) if njit else ()
+    kernels = (_forward, _backward, _fill, _project_forward, _project_backward) if njit else ()
     return any(k.stats.cache_misses for k in kernels)
 
 
 if njit is not None:
     @njit(inline="always")
-    def _tile_params(gauss, start, count, means2d, conics, opacities, colors, depths):
-        """The tile's list as one contiguous block [count, 10]: x, y, conic a, b, c, opacity, r, g, b, z (each list
-        entry is read by every pixel of the tile)."""
-        P = np.empty((count, 10))
-        for j in range(count):
-            n = gauss[start + j]
-            P[j, 0], P[j, 1] = means2d[n, 0], means2d[n, 1]
-            P[j, 2], P[j, 3], P[j, 4] = conics[n, 0], conics[n, 1], conics[n, 2]
-            P[j, 5] = opacities[n]
-            P[j, 6], P[j, 7], P[j, 8] = colors[n, 0], colors[n, 1], colors[n, 2]
-            P[j, 9] = depths[n]
-        return P
+    def _ellipse(conics, opacities, n, out):
+        """Gaussian n's bounds on the pixels where its alpha can reach 1/255, in float64 (alpha = opacity
+        exp(-0.5 d^T conic d) >= 1/255 where d^T conic d <= limit = 2 ln(255 opacity), taken a hair over): out[n] =
+        (B, det, limit, 1 / A, sqrt(limit A / det)) of its conic (A, B, C), limit -1 where the conic is not positive
+        definite, so no ellipse bounds it (the whole tile is then walked). Returns limit."""
+        A, B, C = conics[n, 0], conics[n, 1], conics[n, 2]
+        det = A * C - B * B
+        limit = 2.0 * np.log(max(255.0 * opacities[n], 1.0)) * (1.0 + 1e-6) + 1e-6
+        if A > 0.0 and C > 0.0 and det > 0.0:
+            out[n, 0], out[n, 1], out[n, 2], out[n, 3], out[n, 4] = B, det, limit, 1.0 / A, np.sqrt(limit * A / det)
+        else:
+            out[n, 0], out[n, 1], out[n, 2], out[n, 3], out[n, 4] = 0.0, 1.0, -1.0, 0.0, 0.0
+        return limit
+
+    @njit(inline="always")
+    def _rows(my, half, limit, y0, h):
+        """The tile rows [first, end) whose pixel centres (py + 0.5) can lie inside the 1/255 ellipse of a Gaussian
+        centred at row coordinate my, |dy| <= half (`_ellipse`), widened by a hundredth of a pixel."""
+        if limit < 0.0:
+            return y0, y0 + h
+        first = max(y0, int(np.ceil(my - half - 0.5 - 0.01)))
+        end = min(y0 + h, int(np.floor(my + half - 0.5 + 0.01)) + 1)
+        return first, end
+
+    @njit(inline="always")
+    def _chord(mx, dy, B, det, limit, inv_a, x0, w):
+        """The tile columns [first, end) of row offset dy inside the 1/255 ellipse (A dx^2 + 2 B dx dy + C dy^2 <=
+        limit: dx = (-B dy +- sqrt(A limit - det dy^2)) / A), widened by a hundredth of a pixel; empty when the row
+        misses it."""
+        if limit < 0.0:
+            return x0, x0 + w
+        disc = limit - det * dy * dy * inv_a
+        if disc < 0.0:
+            return x0, x0
+        s = np.sqrt(disc * inv_a)
+        centre = mx - B * dy * inv_a - 0.5
+        first = max(x0, int(np.ceil(centre - s - 0.01)))
+        end = min(x0 + w, int(np.floor(centre + s + 0.01)) + 1)
+        return first, max(first, end)
+
+    @njit(inline="always")
+    def _row_start(dx, dy, a, b, c, half):
+        """exp(power) at a row's first pixel (offset dx, dy from the mean) and its ratio to the next pixel's:
+        power = -1/2 (a dx^2 + c dy^2) - b dx dy is quadratic along the row, so each further pixel's exponential is
+        the last one times the ratio, and the ratio shrinks by exp(-a) a pixel."""
+        G = np.exp(-half * (a * dx * dx + c * dy * dy) - b * dx * dy)
+        return G, np.exp(-a * dx - half * a - b * dy)
 
     @njit(parallel=True, cache=True, fastmath=False)
-    def _forward(means2d, conics, opacities, colors, depths, gauss, offsets, counts, width, height, tile, tiles_x,
-                 rgb, acc, depth, final_t, last):
-        for t in prange(len(offsets)):
+    def _forward(means2d, conics, opacities, colors, depths, gauss, offsets, counts, order, width, height, tile,
+                 tiles_x, xs, ys, k, ell, rgb, acc, depth, final_t, last):
+        """Front-to-back compositing, one tile per task (tiles in `order`, longest list first), Gaussian by Gaussian
+        over the rows and columns of the tile its 1/255 ellipse reaches. Arithmetic in the inputs' dtype (the
+        constants k = 1, 1/2, ALPHA_MAX, ALPHA_MIN, T_MIN and the pixel centres xs, ys come in it); the ellipse's rows
+        and chords in float64. Per pixel it leaves the final transmittance and `last`, the list position where the
+        pixel stopped (its count when it never saturated)."""
+        one, half, a_max, a_min, t_min = k[0], k[1], k[2], k[3], k[4]
+        for q in prange(len(order)):
+            t = order[q]
             x0, y0 = (t % tiles_x) * tile, (t // tiles_x) * tile
+            w, h = min(tile, width - x0), min(tile, height - y0)
             start, count = offsets[t], counts[t]
-            P = _tile_params(gauss, start, count, means2d, conics, opacities, colors, depths)
-            for py in range(y0, min(y0 + tile, height)):
-                for px in range(x0, min(x0 + tile, width)):
-                    fx, fy = px + 0.5, py + 0.5
-                    T = 1.0
-                    r = 0.0
-                    g_ = 0.0
-                    b_ = 0.0
-                    a_sum = 0.0
-                    d_sum = 0.0
-                    stop = 0
-                    for j in range(count):
-                        dx, dy = fx - P[j, 0], fy - P[j, 1]
-                        power = -0.5 * (P[j, 2] * dx * dx + P[j, 4] * dy * dy) - P[j, 3] * dx * dy
-                        if power > 0.0 or power < POWER_MIN:
-                            stop = j + 1
+            last[y0:y0 + h, x0:x0 + w] = count
+            active = w * h
+            for j in range(count):
+                if active == 0:
+                    break
+                n = gauss[start + j]
+                B, det, limit, inv_a, half_h = ell[n, 0], ell[n, 1], ell[n, 2], ell[n, 3], ell[n, 4]
+                mx, my = means2d[n, 0], means2d[n, 1]
+                a, b, c = conics[n, 0], conics[n, 1], conics[n, 2]
+                op, z = opacities[n], depths[n]
+                cr, cg, cb = colors[n, 0], colors[n, 1], colors[n, 2]
+                r0, r1 = _rows(np.float64(my), half_h, limit, y0, h)
+                shrink = np.exp(-a)
+                for py in range(r0, r1):
+                    c0, c1 = _chord(np.float64(mx), np.float64(ys[py]) - np.float64(my), B, det, limit, inv_a, x0, w)
+                    if c0 == c1:
+                        continue
+                    dy = ys[py] - my
+                    G_next, ratio = _row_start(xs[c0] - mx, dy, a, b, c, half)
+                    for px in range(c0, c1):
+                        G = G_next
+                        G_next *= ratio
+                        ratio *= shrink
+                        if last[py, px] < count:             # saturated at an earlier entry
                             continue
-                        alpha = min(ALPHA_MAX, P[j, 5] * np.exp(power))
-                        if alpha < ALPHA_MIN:
-                            stop = j + 1
+                        if limit < 0.0:                      # no ellipse: the exponent itself, which may be > 0
+                            dx = xs[px] - mx
+                            power = -half * (a * dx * dx + c * dy * dy) - b * dx * dy
+                            if power > 0.0:
+                                continue
+                            G = np.exp(power)
+                        alpha = min(a_max, op * G)
+                        if alpha < a_min:
                             continue
-                        next_t = T * (1.0 - alpha)
-                        if next_t <= T_MIN:
-                            break
-                        w = alpha * T
-                        r += w * P[j, 6]
-                        g_ += w * P[j, 7]
-                        b_ += w * P[j, 8]
-                        a_sum += w
-                        d_sum += w * P[j, 9]
-                        T = next_t
-                        stop = j + 1
-                    rgb[py, px, 0], rgb[py, px, 1], rgb[py, px, 2] = r, g_, b_
-                    acc[py, px] = a_sum
-                    depth[py, px] = d_sum
-                    final_t[py, px] = T
-                    last[py, px] = stop          # entries the pixel reached, counted from the tile's first
+                        T = final_t[py, px]
+                        next_t = T * (one - alpha)
+                        if next_t <= t_min:
+                            last[py, px] = j
+                            active -= 1
+                            continue
+                        wt = alpha * T
+                        rgb[py, px, 0] += wt * cr
+                        rgb[py, px, 1] += wt * cg
+                        rgb[py, px, 2] += wt * cb
+                        acc[py, px] += wt
+                        depth[py, px] += wt * z
+                        final_t[py, px] = next_t
 
     @njit(parallel=True, cache=True, fastmath=False)
-    def _backward(means2d, conics, opacities, colors, depths, gauss, offsets, counts, width, height, tile, tiles_x,
-                  final_t, last, g_rgb, g_acc, g_depth, entries):
-        """Gradients per list entry into entries [M, 10]: means2d (2), conics (3), opacity, colour (3), depth."""
-        for t in prange(len(offsets)):
-            x0, y0 = (t % tiles_x) * tile, (t // tiles_x) * tile
-            start, count = offsets[t], counts[t]
-            P = _tile_params(gauss, start, count, means2d, conics, opacities, colors, depths)
-            D = np.zeros((count, 10))
-            for py in range(y0, min(y0 + tile, height)):
-                for px in range(x0, min(x0 + tile, width)):
-                    fx, fy = px + 0.5, py + 0.5
-                    gr, gg, gb = g_rgb[py, px, 0], g_rgb[py, px, 1], g_rgb[py, px, 2]
-                    ga, gd = g_acc[py, px], g_depth[py, px]
-                    T = final_t[py, px]
-                    after = 0.0                                  # sum over later Gaussians of w_j g_j
-                    for j in range(last[py, px] - 1, -1, -1):
-                        dx, dy = fx - P[j, 0], fy - P[j, 1]
-                        power = -0.5 * (P[j, 2] * dx * dx + P[j, 4] * dy * dy) - P[j, 3] * dx * dy
-                        if power > 0.0 or power < POWER_MIN:
+    def _backward(means2d, conics, opacities, colors, depths, gauss, offsets, counts, order, blocks, width, height,
+                  tile, tiles_x, xs, ys, k, ell, final_t, last, g_rgb, g_acc, g_depth, buffer, total):
+        """Gradients into total [N, 10] (means2d 2, conics 3, opacity, colour 3, depth), block of tiles by block
+        (`blocks`: tile indices where each starts, tiles in list order): the block's tiles in parallel, each
+        walking its pixels back to front from their final transmittance (T_k = T_{k+1} / (1 - alpha_k)) and writing
+        one row of `buffer` per list entry; then the block's rows added to their Gaussians in list order, on one
+        thread. What a Gaussian gets is a sum in list order whatever the thread count and the block sizes."""
+        one, half, a_max, a_min = k[0], k[1], k[2], k[3]
+        for bk in range(len(blocks) - 1):
+            t_first, t_end = blocks[bk], blocks[bk + 1]
+            base = offsets[t_first]
+            for q in prange(t_first, t_end):
+                t = order[q]
+                x0, y0 = (t % tiles_x) * tile, (t // tiles_x) * tile
+                w, h = min(tile, width - x0), min(tile, height - y0)
+                start = offsets[t]
+                T = final_t[y0:y0 + h, x0:x0 + w].copy()
+                after = np.zeros_like(T)                    # per pixel: sum over later Gaussians of w_j g_j
+                reached = 0
+                for py in range(h):
+                    for px in range(w):
+                        reached = max(reached, last[y0 + py, x0 + px])
+                buffer[start - base:start - base + counts[t]] = 0.0
+                for j in range(reached - 1, -1, -1):
+                    n = gauss[start + j]
+                    B, det, limit, inv_a, half_h = ell[n, 0], ell[n, 1], ell[n, 2], ell[n, 3], ell[n, 4]
+                    mx, my = means2d[n, 0], means2d[n, 1]
+                    a, b, c = conics[n, 0], conics[n, 1], conics[n, 2]
+                    op, z = opacities[n], depths[n]
+                    cr, cg, cb = colors[n, 0], colors[n, 1], colors[n, 2]
+                    d_m0 = d_m1 = d_a = d_b = d_c = d_op = d_r = d_g = d_b_ = d_z = half - half
+                    r0, r1 = _rows(np.float64(my), half_h, limit, y0, h)
+                    shrink = np.exp(-a)
+                    for py in range(r0, r1):
+                        c0, c1 = _chord(np.float64(mx), np.float64(ys[py]) - np.float64(my), B, det, limit, inv_a,
+                                        x0, w)
+                        if c0 == c1:
                             continue
-                        G = np.exp(power)
-                        raw = P[j, 5] * G
-                        alpha = min(ALPHA_MAX, raw)
-                        if alpha < ALPHA_MIN:
-                            continue
-                        T = T / (1.0 - alpha)
-                        w = alpha * T
-                        D[j, 6] += w * gr
-                        D[j, 7] += w * gg
-                        D[j, 8] += w * gb
-                        D[j, 9] += w * gd
-                        g_k = gr * P[j, 6] + gg * P[j, 7] + gb * P[j, 8] + ga + gd * P[j, 9]
-                        d_alpha = T * g_k - after / (1.0 - alpha)
-                        after += w * g_k
-                        if raw > ALPHA_MAX:                      # clamped: no gradient to opacity or shape
-                            continue
-                        D[j, 5] += d_alpha * G
-                        d_power = d_alpha * alpha
-                        D[j, 2] += -0.5 * dx * dx * d_power
-                        D[j, 3] += -dx * dy * d_power
-                        D[j, 4] += -0.5 * dy * dy * d_power
-                        D[j, 0] += (P[j, 2] * dx + P[j, 3] * dy) * d_power
-                        D[j, 1] += (P[j, 4] * dy + P[j, 3] * dx) * d_power
-            entries[start:start + count] = D
+                        dy = ys[py] - my
+                        G_next, ratio = _row_start(xs[c0] - mx, dy, a, b, c, half)
+                        for px in range(c0, c1):
+                            G = G_next
+                            G_next *= ratio
+                            ratio *= shrink
+                            if j >= last[py, px]:
+                                continue
+                            dx = xs[px] - mx
+                            if limit < 0.0:
+                                power = -half * (a * dx * dx + c * dy * dy) - b * dx * dy
+                                if power > 0.0:
+                                    continue
+                                G = np.exp(power)
+                            raw = op * G
+                            alpha = min(a_max, raw)
+                            if alpha < a_min:
+                                continue
+                            ly, lx = py - y0, px - x0
+                            Tk = T[ly, lx] / (one - alpha)
+                            T[ly, lx] = Tk
+                            wt = alpha * Tk
+                            gr, gg, gb = g_rgb[py, px, 0], g_rgb[py, px, 1], g_rgb[py, px, 2]
+                            gd = g_depth[py, px]
+                            d_r += wt * gr
+                            d_g += wt * gg
+                            d_b_ += wt * gb
+                            d_z += wt * gd
+                            g_k = gr * cr + gg * cg + gb * cb + g_acc[py, px] + gd * z
+                            d_alpha = Tk * g_k - after[ly, lx] / (one - alpha)
+                            after[ly, lx] += wt * g_k
+                            if raw > a_max:                  # clamped: no gradient to opacity or shape
+                                continue
+                            d_op += d_alpha * G
+                            d_power = d_alpha * alpha
+                            d_a += -half * dx * dx * d_power
+                            d_b += -dx * dy * d_power
+                            d_c += -half * dy * dy * d_power
+                            d_m0 += (a * dx + b * dy) * d_power
+                            d_m1 += (c * dy + b * dx) * d_power
+                    e = start + j - base
+                    buffer[e, 0], buffer[e, 1] = d_m0, d_m1
+                    buffer[e, 2], buffer[e, 3], buffer[e, 4] = d_a, d_b, d_c
+                    buffer[e, 5] = d_op
+                    buffer[e, 6], buffer[e, 7], buffer[e, 8] = d_r, d_g, d_b_
+                    buffer[e, 9] = d_z
+            end = offsets[t_end - 1] + counts[t_end - 1]
+            for e in range(base, end):
+                n = gauss[e]
+                for col in range(10):
+                    total[n, col] += buffer[e - base, col]
 
 
 if njit is not None:
@@ -228,17 +345,16 @@ if njit is not None:
         return q <= limit
 
     @njit(parallel=True, cache=True)
-    def _fill(vis, order, x0, x1, y0, y1, tiles_x, n_tiles, m2d, conics, opacities, tile, width, height):
+    def _fill(vis, order, x0, x1, y0, y1, tiles_x, n_tiles, m2d, conics, opacities, tile, width, height, ell):
         """Tile lists of the Gaussians `vis` over their tile ranges, each list near to far (`order`), a tile left out
         of a Gaussian's list where its alpha stays below 1/255 at every pixel centre of the tile (exact: the
-        compositing would skip it at each of them)."""
+        compositing would skip it at each of them); each listed Gaussian's ellipse into `ell` (`_ellipse`)."""
         size = (x1 - x0 + 1) * (y1 - y0 + 1)
         start = np.cumsum(size) - size
         keep = np.empty(size.sum(), np.bool_)
         for k in prange(len(vis)):
             i = vis[k]
-            # d^T conic d at which opacity exp(-0.5 d^T conic d) = 1/255, a hair over
-            limit = 2.0 * np.log(max(255.0 * opacities[i], 1.0)) * (1.0 + 1e-9) + 1e-9
+            limit = _ellipse(conics, opacities, i, ell)
             pos = start[k]
             for ty in range(y0[k], y1[k] + 1):
                 py0, py1 = ty * tile + 0.5, min((ty + 1) * tile, height) - 0.5
@@ -256,7 +372,7 @@ if njit is not None:
                     pos += 1
         offsets = np.cumsum(counts) - counts
         cursor = offsets.copy()
-        gauss = np.empty(counts.sum(), np.int64)
+        gauss = np.empty(counts.sum(), np.int32)
         for k in order:                                  # near to far: every tile's list comes out sorted
             pos = start[k]
             for ty in range(y0[k], y1[k] + 1):
@@ -267,14 +383,6 @@ if njit is not None:
                         cursor[t] += 1
                     pos += 1
         return gauss, offsets, counts
-
-
-    @njit(cache=True)
-    def _sum_entries(gauss, entries, total):
-        """total[gauss[k]] += entries[k] for every list entry k (rows of a 2-D array)."""
-        for k in range(len(gauss)):
-            for c in range(entries.shape[1]):
-                total[gauss[k], c] += entries[k, c]
 
 
 if njit is not None:
@@ -435,48 +543,89 @@ if njit is not None:
 
 def bin_tiles(proj, vis, x0, x1, y0, y1, tiles_x: int, tiles_y: int, tile: int, width: int, height: int):
     """Return the tile lists (gauss [M], offsets [T], counts [T]) of the Gaussians `vis` of `proj`
-    (rasterize.Projected) with inclusive tile ranges x0..x1, y0..y1 (rasterize.tile_ranges): each tile's list sorted
-    near to far, without the tiles of its range where a Gaussian's alpha stays below 1/255."""
+    (rasterize.Projected) with inclusive tile ranges x0..x1, y0..y1 (rasterize.tile_ranges), each tile's list sorted
+    near to far, without the tiles of its range where a Gaussian's alpha stays below 1/255; and the listed Gaussians'
+    ellipses [N, 5] (`_ellipse`), which bound the pixels compositing visits."""
     order = torch.argsort(proj.depths.detach()[vis], stable=True).numpy()
     arrays = [t.contiguous().numpy() for t in (vis, x0, x1, y0, y1)]
+    ell = np.zeros((len(proj.means2d), 5))
     with launching():
         gauss, offsets, counts = _fill(arrays[0], order, *arrays[1:], tiles_x, tiles_x * tiles_y, _np(proj.means2d),
-                                       _np(proj.conics), _np(proj.opacities), tile, width, height)
-    return torch.from_numpy(gauss), torch.from_numpy(offsets), torch.from_numpy(counts)
+                                       _np(proj.conics), _np(proj.opacities), tile, width, height, ell)
+    return torch.from_numpy(gauss), torch.from_numpy(offsets), torch.from_numpy(counts), torch.from_numpy(ell)
 
 
-def _np(x: torch.Tensor) -> np.ndarray:
-    return x.detach().to(torch.float64).contiguous().numpy()
+def _np(x: torch.Tensor, dtype: torch.dtype = torch.float64) -> np.ndarray:
+    """x as a contiguous numpy array of `dtype`: a view, no copy, where it already is one."""
+    return x.detach().to(dtype).contiguous().numpy()
+
+
+def _compute_dtype(x: torch.Tensor) -> torch.dtype:
+    """The compositing's arithmetic: float64 for float64 inputs, float32 for every other dtype."""
+    return torch.float64 if x.dtype == torch.float64 else torch.float32
+
+
+def gradient_blocks(counts: np.ndarray, itemsize: int, budget: int | None = None) -> tuple[np.ndarray, int]:
+    """(blocks, rows): where each block of consecutive tiles starts (and the tile count at the end), and the most
+    list entries one block holds. A block is the tiles whose lists start within one window of `budget` bytes of
+    gradient rows (10 values of `itemsize` bytes per entry), so its rows take at most the budget plus the longest
+    list's; the blocks depend on the lists alone."""
+    budget = GRADIENT_BUDGET_BYTES if budget is None else budget
+    window = max(1, budget // (10 * itemsize))
+    offsets = np.cumsum(counts) - counts
+    starts = np.flatnonzero(np.diff(offsets // window, prepend=-1))
+    blocks = np.append(starts, len(counts)).astype(np.int64)
+    rows = int(np.add.reduceat(counts, starts).max()) if len(starts) else 0
+    return blocks, rows
+
+
+def tile_order(counts: np.ndarray, blocks: np.ndarray) -> np.ndarray:
+    """The tiles block by block, each block's longest lists first (threads take tiles one at a time in this order,
+    so the long ones do not come last)."""
+    block_of = np.repeat(np.arange(len(blocks) - 1), np.diff(blocks))
+    return np.lexsort((np.arange(len(counts)), -counts, block_of)).astype(np.int64)
 
 
 class _Composite(torch.autograd.Function):
     """(means2d, conics, opacities, colors, depths) -> (colour premultiplied by alpha [H, W, 3], alpha [H, W],
-    alpha-weighted depth sum [H, W]) over the binned lists `bins` (gauss [M], offsets [T], counts [T])."""
+    alpha-weighted depth sum [H, W]) over the binned lists `bins` (`bin_tiles`: gauss, offsets, counts, ellipses), in
+    float32 (float64 for float64 means2d). The backward's memory past the per-pixel state is one block's gradient rows
+    (`gradient_blocks`, GRADIENT_BUDGET_BYTES) and the per-Gaussian sums."""
 
     @staticmethod
     def forward(ctx, means2d, conics, opacities, colors, depths, bins, width, height, tile, tiles_x):
-        gauss, offsets, counts = (b.contiguous().numpy() for b in bins)
-        arrays = [_np(x) for x in (means2d, conics, opacities, colors, depths)]
-        rgb = np.zeros((height, width, 3))
-        acc = np.zeros((height, width))
-        depth = np.zeros((height, width))
-        final_t = np.ones((height, width))
-        last = np.zeros((height, width), np.int64)
-        with launching():
-            _forward(*arrays, gauss, offsets, counts, width, height, tile, tiles_x, rgb, acc, depth, final_t, last)
-        ctx.saved = (arrays, gauss, offsets, counts, width, height, tile, tiles_x, final_t, last)
-        dtype = means2d.dtype
-        return tuple(torch.from_numpy(x).to(dtype) for x in (rgb, acc, depth))
+        dtype = _compute_dtype(means2d)
+        gauss, offsets, counts, ell = (b.contiguous().numpy() for b in bins)
+        arrays = [_np(x, dtype) for x in (means2d, conics, opacities, colors, depths)]
+        itemsize = arrays[0].itemsize
+        blocks, rows = gradient_blocks(counts, itemsize)
+        order = tile_order(counts, blocks)
+        f = arrays[0].dtype
+        k = np.array([1.0, 0.5, ALPHA_MAX, ALPHA_MIN, T_MIN], f)
+        xs, ys = np.arange(width, dtype=f) + f.type(0.5), np.arange(height, dtype=f) + f.type(0.5)
+        rgb, acc, depth = np.zeros((height, width, 3), f), np.zeros((height, width), f), np.zeros((height, width), f)
+        final_t, last = np.ones((height, width), f), np.zeros((height, width), np.int32)
+        with launching(), _one_tile_at_a_time():
+            _forward(*arrays, gauss, offsets, counts, order, width, height, tile, tiles_x, xs, ys, k, ell, rgb, acc,
+                     depth, final_t, last)
+        ctx.save_for_backward(means2d, conics, opacities, colors, depths)
+        ctx.lists = (gauss, offsets, counts, order, blocks, rows, width, height, tile, tiles_x, xs, ys, k, ell, final_t,
+                     last)
+        return tuple(torch.from_numpy(x).to(means2d.dtype) for x in (rgb, acc, depth))
 
     @staticmethod
     def backward(ctx, g_rgb, g_acc, g_depth):
-        arrays, gauss, offsets, counts, width, height, tile, tiles_x, final_t, last = ctx.saved
-        entries = np.empty((len(gauss), 10))   # per list entry: means2d (2), conics (3), opacity, colour (3), depth
-        gradients = _np(g_rgb), _np(g_acc), _np(g_depth)
-        total = np.zeros((len(arrays[0]), 10))
-        with launching():
-            _backward(*arrays, gauss, offsets, counts, width, height, tile, tiles_x, final_t, last, *gradients, entries)
-            _sum_entries(gauss, entries, total)
+        (gauss, offsets, counts, order, blocks, rows, width, height, tile, tiles_x, xs, ys, k, ell, final_t,
+         last) = ctx.lists
+        saved = ctx.saved_tensors
+        dtype = _compute_dtype(saved[0])
+        arrays = [_np(x, dtype) for x in saved]
+        gradients = [_np(g, dtype) for g in (g_rgb, g_acc, g_depth)]
+        buffer = np.empty((rows, 10), arrays[0].dtype)
+        total = np.zeros((len(arrays[0]), 10), arrays[0].dtype)
+        with launching(), _one_tile_at_a_time():
+            _backward(*arrays, gauss, offsets, counts, order, blocks, width, height, tile, tiles_x, xs, ys, k, ell,
+                      final_t, last, *gradients, buffer, total)
         total = torch.from_numpy(total).to(g_rgb.dtype)
         return (total[:, 0:2], total[:, 2:5], total[:, 5], total[:, 6:9], total[:, 9], None, None, None, None, None)
 

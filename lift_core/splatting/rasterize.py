@@ -26,20 +26,25 @@ import torch
 from lift_core.splatting.conventions import ALPHA_MAX, ALPHA_MIN, EPS_2D, NEAR, T_MIN
 from lift_core.splatting.gaussians import world_covariances
 
+TORCH_TILE = 8                       # tile sides in pixels (RasterSettings.tile_size)
+NATIVE_TILE = 16
+
 
 @dataclass
 class RasterSettings:
-    """Settings of the CPU tile rasterizer.
+    """Settings of the CPU tile rasterizers.
 
-    tile_size: pixels per tile side (gsplat uses 16 on the GPU; on the CPU 8 wastes fewer pixel-Gaussian pairs:
-        0.15 s instead of 0.32 s for the 10k-Gaussian 128x128 benchmark).
+    tile_size: pixels per tile side; None: the backend's own. The `torch` backend evaluates every pixel of a tile
+        against its whole list, so 8 wastes fewer pixel-Gaussian pairs (0.15 s instead of 0.32 s for the 10k-Gaussian
+        128x128 benchmark); the `native` one visits only the pixels each Gaussian's ellipse reaches, so larger tiles
+        cost fewer list entries and it takes gsplat's 16 (NATIVE_TILE; docs/performance.md).
     max_elements: bound on pixels x Gaussians evaluated at once (memory ~ 40 bytes each with autograd).
     saturation_pass_from: when a tile's list is at least this long, a first pass without gradients finds, per tile,
         where every pixel's transmittance has fallen to 1e-4, and the lists are cut there (exact: what follows has zero
         weight); trained, opaque scenes have long lists and saturate early. 0 turns the pass off.
     """
 
-    tile_size: int = 8
+    tile_size: int | None = None
     max_elements: int = 1 << 23
     saturation_pass_from: int = 48
 
@@ -220,7 +225,7 @@ def rasterize_tiles(means, quats, scales, opacities, colors, viewmat, K, width: 
     tiles evaluated in batches padded to their longest list (memory bounded by `settings.max_elements`)."""
     settings = settings or RasterSettings()
     background = torch.zeros(3, dtype=means.dtype) if background is None else background
-    ts = settings.tile_size
+    ts = settings.tile_size or TORCH_TILE
     proj = project(means, quats, scales, opacities, viewmat, K, width, height)
     gauss, offsets, per_tile, tiles_x, tiles_y = bin_tiles(proj, width, height, ts)
     py, px = torch.meshgrid(torch.arange(ts, dtype=means.dtype), torch.arange(ts, dtype=means.dtype), indexing="ij")
@@ -289,7 +294,7 @@ def _rasterize_native(means, quats, scales, opacities, colors, viewmat, K, width
                       background=None, settings: RasterSettings | None = None) -> RenderOutput:
     from lift_core.splatting import native
 
-    ts = (settings or RasterSettings()).tile_size
+    ts = (settings or RasterSettings()).tile_size or NATIVE_TILE
     background = torch.zeros(3, dtype=means.dtype) if background is None else background
     if K.requires_grad:                                   # the compiled projection has no gradient in K
         proj = project(means, quats, scales, opacities, viewmat, K, width, height)
@@ -329,7 +334,8 @@ _PREPARED_DONE = False
 
 
 def prepare_native() -> float | None:
-    """Make the native kernels ready in this process, once, by rendering two Gaussians, taking their gradient and
+    """Make the native kernels ready in this process, once, by rendering two Gaussians in float32 and in float64 (the
+    compositing kernels compile for each), taking their gradients and
     finding a few points' nearest neighbours: numba loads each kernel from its cache (`native.cache_dir()`) or,
     where the cache holds none for this numba, Python and CPU, compiles it. Processes that share the cache take
     turns (a lock file there): when several start at once on a fresh install, one compiles and the others wait and
@@ -347,14 +353,15 @@ def prepare_native() -> float | None:
             return None
         started = time.perf_counter()
         with _cache_turn(native.cache_dir()), torch.enable_grad():      # a first render may be a no_grad one
-            f64 = {"dtype": torch.float64}
-            viewmat = torch.eye(4, **f64, requires_grad=True)        # the camera's gradient has a kernel of its own
-            means = torch.tensor([[0.0, 0.0, 2.0], [0.1, 0.0, 3.0]], **f64, requires_grad=True)
-            K = torch.tensor([[8.0, 0.0, 8.0], [0.0, 8.0, 8.0], [0.0, 0.0, 1.0]], **f64)
-            out = _rasterize_native(means, torch.tensor([[1.0, 0.0, 0.0, 0.0]] * 2, **f64),
-                                    torch.full((2, 3), 0.1, **f64), torch.full((2,), 0.9, **f64),
-                                    torch.full((2, 3), 0.5, **f64), viewmat, K, 16, 16)
-            (out.rgb.sum() + out.depth.sum()).backward()
+            for dtype in (torch.float32, torch.float64):                # compositing compiles once for each
+                f = {"dtype": dtype}
+                viewmat = torch.eye(4, **f, requires_grad=True)        # the camera's gradient has a kernel of its own
+                means = torch.tensor([[0.0, 0.0, 2.0], [0.1, 0.0, 3.0]], **f, requires_grad=True)
+                K = torch.tensor([[8.0, 0.0, 8.0], [0.0, 8.0, 8.0], [0.0, 0.0, 1.0]], **f)
+                out = _rasterize_native(means, torch.tensor([[1.0, 0.0, 0.0, 0.0]] * 2, **f),
+                                        torch.full((2, 3), 0.1, **f), torch.full((2,), 0.9, **f),
+                                        torch.full((2, 3), 0.5, **f), viewmat, K, 16, 16)
+                (out.rgb.sum() + out.depth.sum()).backward()
             knn_mean_distance(torch.rand(8, 3, generator=torch.Generator().manual_seed(0)))
         _PREPARED_DONE = True
         return time.perf_counter() - started if native.compiled_here() or knn_compiled_here() else None
