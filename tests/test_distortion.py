@@ -107,6 +107,36 @@ def test_offsets_at_several_stamps_are_those_at_each_stamp(anchored):
     assert (together["position"][1].abs().max() == 0) == anchored
 
 
+@pytest.mark.parametrize("anchored", [False, True])
+def test_the_field_in_checkpointed_chunks_gives_the_offsets_and_gradients_of_one_pass(anchored, monkeypatch):
+    """Chunks of 7 Gaussians, each recomputed in the backward, against one chunk of all 50, in float64: the offsets,
+    the Gaussians' gradient and every plane's and layer's gradient agree to rounding; a pass without gradients
+    (rendering) chunks too."""
+    from lift_core.splatting import distortion
+
+    torch.manual_seed(1)
+    field = moved(DistortionField(DistortionFieldSettings(spatial_resolution=8, stamp_resolution=5, features=4,
+                                                          hidden=8, input_anchored=anchored), AABB), bias=True).double()
+    means = (torch.rand(50, 3, dtype=torch.float64) * 2 - 1 + torch.tensor([0.0, 0.0, 3.0])).requires_grad_(True)
+    stamps = torch.tensor([[0.7, -0.4], [-1.0, 0.5], [0.2, 0.9]], dtype=torch.float64)
+    runs = []
+    for chunk in (50, 7):
+        monkeypatch.setattr(distortion, "CHUNK", chunk)
+        field.zero_grad()
+        means.grad = None
+        out = field(means, stamps)
+        weights = torch.Generator().manual_seed(2)
+        sum((o * torch.randn(o.shape, generator=weights, dtype=o.dtype)).sum() for o in out.values()).backward()
+        with torch.no_grad():
+            plain = field(means, stamps)
+        assert all(torch.equal(plain[k], out[k].detach()) for k in out)
+        runs.append([out[k].detach() for k in out] + [means.grad] + [p.grad for p in field.parameters()
+                                                                       if p.grad is not None])
+    assert len(runs[0]) == len(runs[1]) > 20
+    for whole, chunked in zip(*runs):
+        torch.testing.assert_close(chunked, whole, rtol=1e-10, atol=1e-12)
+
+
 def test_regularisers_are_named_and_vanish_on_constant_planes():
     field = DistortionField(DistortionFieldSettings(spatial_resolution=8, stamp_resolution=5, features=2, hidden=8,
                                                     layout="published"), AABB)

@@ -5,14 +5,23 @@ bilinearly sampled features on every plane, features are concatenated across the
 three heads gives offsets of position, rotation (added to the quaternion) and log-scale. Stamp-axis planes start at 1
 (the product then ignores the stamp) and the heads' last layers at 0, so training starts at the canonical scene.
 Coordinates: xyz normalised to [-1, 1] by the box of the initial points; stamps are already in [-1, 1].
+
+The field runs on chunks of CHUNK Gaussians, each chunk's forward recomputed in the backward (activation
+checkpointing), so a training step holds the offsets and one chunk's activations, not the features, products and
+MLP layers of every Gaussian at every stamp: at the paper's scale (818k Gaussians, three stamps a step) those were
+about 13 GB (docs/performance.md, "The paper's scale on the CPU"). The features keep the planes' [features, points]
+layout from sampling through the MLP (no transposed copies).
 """
 
 from __future__ import annotations
 
 import torch
 import torch.nn.functional as F
+from torch.utils.checkpoint import checkpoint
 
 from lift_core.config import DistortionFieldSettings
+
+CHUNK = 1 << 15             # Gaussians per checkpointed chunk of the field (module docstring)
 
 AXES = ("x", "y", "z", "t_i", "t_j")
 SPATIAL_PLANES = (("x", "y"), ("x", "z"), ("y", "z"))
@@ -65,9 +74,14 @@ class DistortionField(torch.nn.Module):
 
     def features(self, means: torch.Tensor, stamps: torch.Tensor) -> torch.Tensor:
         """K-Planes features of points means [N, 3] at one frame stamp [2] ([N, F * scales]) or at several [S, 2]
-        ([S, N, F * scales]); the spatial planes are sampled once for all the stamps."""
+        ([S, N, F * scales])."""
         single = stamps.dim() == 1
-        stamps = stamps.to(means.dtype).reshape(-1, 2)
+        f = self._features(means, stamps.to(means.dtype).reshape(-1, 2)).permute(1, 2, 0)
+        return f[0] if single else f
+
+    def _features(self, means: torch.Tensor, stamps: torch.Tensor) -> torch.Tensor:
+        """Features [F * scales, S, N] of means [N, 3] at stamps [S, 2]: the spatial planes sampled once for all the
+        stamps, each plane's samples [F, S or 1, N] multiplied in that layout."""
         S, N = len(stamps), len(means)
         xyz = 2.0 * (means - self.aabb[0]) / (self.aabb[1] - self.aabb[0]).clamp_min(1e-8) - 1.0
         coords = torch.cat([xyz.expand(S, N, 3), stamps[:, None].expand(S, N, 2)], -1)        # [S, N, 5]
@@ -78,22 +92,41 @@ class DistortionField(torch.nn.Module):
                 on_stamp = a.startswith("t") or b.startswith("t")
                 uv = coords[:S if on_stamp else 1][..., [AXES.index(a), AXES.index(b)]].reshape(1, -1, 1, 2)
                 sampled = F.grid_sample(grid, uv, mode="bilinear", padding_mode="border", align_corners=True)
-                f = f * sampled[0, :, :, 0].T.reshape(-1, N, grid.shape[1])                       # [S or 1, N, F]
-            out.append(f.expand(S, N, -1))
-        features = torch.cat(out, -1)
-        return features[0] if single else features
+                f = f * sampled.reshape(grid.shape[1], -1, N)                                    # [F, S or 1, N]
+            out.append(f.expand(-1, S, N))
+        return torch.cat(out, 0)
+
+    def _offsets(self, means: torch.Tensor, stamps: torch.Tensor) -> tuple[torch.Tensor, ...]:
+        """(position, rotation, log_scale) offsets [S, N, 3 / 4 / 3] of means [N, 3] at stamps [S, 2]: the MLP on the
+        features as matrix products over the points axis."""
+        f = self._features(means, stamps)
+        S, N = f.shape[1:]
+        x = f.reshape(len(f), S * N)
+        linear, _ = self.trunk
+        h = torch.relu(torch.addmm(linear.bias[:, None], linear.weight, x))
+        out = []
+        for head in self.heads.values():
+            first, _, last = head
+            z = torch.relu(torch.addmm(first.bias[:, None], first.weight, h))
+            out.append(torch.addmm(last.bias[:, None], last.weight, z).reshape(-1, S, N).permute(1, 2, 0))
+        return tuple(out)
 
     def forward(self, means: torch.Tensor, stamps: torch.Tensor) -> dict[str, torch.Tensor]:
         """Offsets {"position", "rotation", "log_scale"} of Gaussians means [N, 3] at one frame stamp [2] ([N, 3],
         [N, 4], [N, 3]) or at several [S, 2] ([S, N, ...]); with `input_anchored`, minus those at the input stamp
         (0, 0)."""
-        if not self.settings.input_anchored:
-            h = self.trunk(self.features(means, stamps))
-            return {name: head(h) for name, head in self.heads.items()}
         several = stamps.to(means.dtype).reshape(-1, 2)
-        h = self.trunk(self.features(means, torch.cat([several, means.new_zeros(1, 2)])))
-        offsets = {name: head(h) for name, head in self.heads.items()}
-        return {name: (o[:-1] - o[-1:]).reshape(*stamps.shape[:-1], *o.shape[1:]) for name, o in offsets.items()}
+        anchored = self.settings.input_anchored
+        if anchored:
+            several = torch.cat([several, means.new_zeros(1, 2)])
+        keep = torch.is_grad_enabled()
+        parts = [checkpoint(self._offsets, chunk, several, use_reentrant=False) if keep else
+                 self._offsets(chunk, several) for chunk in means.split(CHUNK)]
+        offsets = {name: torch.cat([part[k] for part in parts], 1) if parts else means.new_zeros(len(several), 0, d)
+                   for k, (name, d) in enumerate((("position", 3), ("rotation", 4), ("log_scale", 3)))}
+        if anchored:
+            offsets = {name: o[:-1] - o[-1:] for name, o in offsets.items()}
+        return {name: o.reshape(*stamps.shape[:-1], *o.shape[1:]) for name, o in offsets.items()}
 
     def regularisers(self) -> dict[str, torch.Tensor]:
         """Named plane regularisers: total variation of the spatial planes, smoothness (second difference) along the
