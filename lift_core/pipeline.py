@@ -355,14 +355,15 @@ class TrainingData:
 
 def training_data(images: np.ndarray, registration: Registration, depth: np.ndarray, plan: Plan,
                   settings: TrainingSettings) -> TrainingData:
-    """Return the training views (images [V, H, W, 3] uint8 with the registered c2w, K scaled to the frames, the plan's
-    stamps and calibrated depth [V, H, W]) and the held-out ones (every `holdout_every`-th generated view)."""
+    """Return the training views (images [V, H, W, 3] uint8, kept so, with the registered c2w, K scaled to the frames,
+    the plan's stamps and calibrated depth [V, H, W]) and the held-out ones (every `holdout_every`-th generated
+    view)."""
     H, W = images.shape[1:3]
     K = torch.from_numpy(frame_intrinsics(registration, W, H)).float()
     c2w = registration.c2w
     views, held_out = [], []
     for v in range(len(images)):
-        view = View(torch.from_numpy(images[v]).float() / 255.0, torch.from_numpy(c2w[v]).float(), K,
+        view = View(torch.from_numpy(images[v]), torch.from_numpy(c2w[v]).float(), K,
                     torch.from_numpy(plan.stamps[v]).float(), torch.from_numpy(depth[v]).float(), v == 0)
         hold = settings.holdout_every > 0 and v > 0 and v % settings.holdout_every == 0
         (held_out if hold else views).append(view)

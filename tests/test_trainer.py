@@ -289,3 +289,16 @@ def test_cuda_training_with_gsplat_densifies_trains_the_field_and_matches_the_cp
         assert any(p.grad is not None and p.grad.abs().sum() > 0 for p in trainer.field.parameters())
         scores[device] = log["eval"][-1]["psnr"]
     assert abs(scores["cuda"] - scores["cpu"]) < 1.0      # float32 kernels differ; the fit must not
+
+
+def test_views_kept_as_uint8_train_to_the_gaussians_of_views_in_float():
+    """Training keeps its views' images as uint8 (`View.target` converts each when its loss needs it): the same
+    image as float in [0, 1] trains to the same Gaussians, bit for bit, and the uint8 view takes a quarter of the
+    memory."""
+    view = tiny_problem()[1]
+    as_bytes = View(torch.round(view.image * 255).to(torch.uint8), view.c2w, view.K, depth=view.depth, is_input=True)
+    assert torch.equal(as_bytes.target(), view.image)
+    assert as_bytes.image.nbytes * 4 == view.image.nbytes
+    results = [Trainer(tiny_problem()[0], [v], SETTINGS, scene_extent=4.0, eval_views=[v]).train()[0]
+               for v in (view, as_bytes)]
+    assert torch.equal(results[0].means, results[1].means) and torch.equal(results[0].sh, results[1].sh)

@@ -10,7 +10,7 @@ The field runs on chunks of CHUNK Gaussians, each chunk's forward recomputed in 
 checkpointing), so a training step holds the offsets and one chunk's activations, not the features, products and
 MLP layers of every Gaussian at every stamp: at the paper's scale (818k Gaussians, three stamps a step) those were
 about 13 GB (docs/performance.md, "The paper's scale on the CPU"). The features keep the planes' [features, points]
-layout from sampling through the MLP (no transposed copies).
+layout while the planes' samples are multiplied, and are laid out point by point once, for the MLP.
 """
 
 from __future__ import annotations
@@ -98,18 +98,12 @@ class DistortionField(torch.nn.Module):
 
     def _offsets(self, means: torch.Tensor, stamps: torch.Tensor) -> tuple[torch.Tensor, ...]:
         """(position, rotation, log_scale) offsets [S, N, 3 / 4 / 3] of means [N, 3] at stamps [S, 2]: the MLP on the
-        features as matrix products over the points axis."""
+        features laid out point by point (one copy of them; a points-major product runs about twice as fast as one
+        over the points axis on the CPU)."""
         f = self._features(means, stamps)
         S, N = f.shape[1:]
-        x = f.reshape(len(f), S * N)
-        linear, _ = self.trunk
-        h = torch.relu(torch.addmm(linear.bias[:, None], linear.weight, x))
-        out = []
-        for head in self.heads.values():
-            first, _, last = head
-            z = torch.relu(torch.addmm(first.bias[:, None], first.weight, h))
-            out.append(torch.addmm(last.bias[:, None], last.weight, z).reshape(-1, S, N).permute(1, 2, 0))
-        return tuple(out)
+        h = self.trunk(f.permute(1, 2, 0).reshape(S * N, len(f)))
+        return tuple(head(h).reshape(S, N, -1) for head in self.heads.values())
 
     def forward(self, means: torch.Tensor, stamps: torch.Tensor) -> dict[str, torch.Tensor]:
         """Offsets {"position", "rotation", "log_scale"} of Gaussians means [N, 3] at one frame stamp [2] ([N, 3],

@@ -17,8 +17,9 @@ from lift_core.splatting.rasterize import RenderOutput, rasterize
 
 @dataclass
 class View:
-    """An image with its camera: image [H, W, 3] float in [0, 1], c2w [4, 4], K [3, 3], stamp [2] (the distortion
-    field's (t_i, t_j)), optional calibrated z-depth [H, W] (0 = unknown), whether it is the input view."""
+    """An image with its camera: image [H, W, 3] float in [0, 1] or uint8 (a quarter of the memory: training keeps
+    its views so), c2w [4, 4], K [3, 3], stamp [2] (the distortion field's (t_i, t_j)), optional calibrated z-depth
+    [H, W] (0 = unknown), whether it is the input view."""
 
     image: torch.Tensor
     c2w: torch.Tensor
@@ -26,6 +27,10 @@ class View:
     stamp: torch.Tensor = field(default_factory=lambda: torch.zeros(2))
     depth: torch.Tensor | None = None
     is_input: bool = False
+
+    def target(self) -> torch.Tensor:
+        """The image as float in [0, 1]."""
+        return self.image.float() / 255.0 if self.image.dtype == torch.uint8 else self.image
 
 
 def render_pose(g: Gaussians, w2c: torch.Tensor, K, width: int, height: int, background: torch.Tensor,

@@ -221,11 +221,12 @@ class Trainer:
         view = self.views[index]
         out = render_view(self.g, view, self.background, offsets, self.backend)
         out.info.means2d.retain_grad()
-        l1 = (out.rgb - view.image).abs().mean()
-        loss = (1 - s.lambda_dssim) * l1 + s.lambda_dssim * (1 - ssim(out.rgb, view.image))
+        target = view.target()
+        l1 = (out.rgb - target).abs().mean()
+        loss = (1 - s.lambda_dssim) * l1 + s.lambda_dssim * (1 - ssim(out.rgb, target))
         terms = {"l1": l1.item()}
         if s.w_lpips > 0 and self.lpips is not None:
-            lp = self.lpips(out.rgb, view.image).mean()
+            lp = self.lpips(out.rgb, target).mean()
             loss = loss + s.w_lpips * lp
             terms["lpips"] = lp.item()
         if s.use_depth and s.w_depth > 0 and view.depth is not None:
@@ -316,8 +317,8 @@ class Trainer:
         with torch.no_grad():
             outs = [render_view(self.g, v, self.background, backend=self.backend).rgb.clamp(0, 1)
                     for v in self.eval_views]
-            return {"psnr": float(np.mean([psnr(o, v.image) for o, v in zip(outs, self.eval_views)])),
-                    "ssim": float(np.mean([float(ssim(o, v.image)) for o, v in zip(outs, self.eval_views)]))}
+            return {"psnr": float(np.mean([psnr(o, v.target()) for o, v in zip(outs, self.eval_views)])),
+                    "ssim": float(np.mean([float(ssim(o, v.target())) for o, v in zip(outs, self.eval_views)]))}
 
     def train(self, max_seconds: float | None = None) -> tuple[Gaussians, dict]:
         """Run to the end (or `max_seconds`); return (canonical Gaussians, training log)."""
