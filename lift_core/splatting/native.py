@@ -142,9 +142,9 @@ if njit is not None:
         centred at row coordinate my, |dy| <= half (`_ellipse`), widened by a hundredth of a pixel."""
         if limit < 0.0:
             return y0, y0 + h
-        first = max(y0, int(np.ceil(my - half - 0.5 - 0.01)))
-        end = min(y0 + h, int(np.floor(my + half - 0.5 + 0.01)) + 1)
-        return first, end
+        first = int(np.ceil(min(max(my - half - 0.51, y0), y0 + h)))        # clamped before the int: no overflow
+        end = int(np.floor(min(max(my + half - 0.49, y0 - 1), y0 + h - 1))) + 1
+        return first, max(first, end)
 
     @njit(inline="always")
     def _chord(mx, dy, B, det, limit, inv_a, x0, w):
@@ -158,8 +158,8 @@ if njit is not None:
             return x0, x0
         s = np.sqrt(disc * inv_a)
         centre = mx - B * dy * inv_a - 0.5
-        first = max(x0, int(np.ceil(centre - s - 0.01)))
-        end = min(x0 + w, int(np.floor(centre + s + 0.01)) + 1)
+        first = int(np.ceil(min(max(centre - s - 0.01, x0), x0 + w)))
+        end = int(np.floor(min(max(centre + s + 0.01, x0 - 1), x0 + w - 1))) + 1
         return first, max(first, end)
 
     @njit(inline="always")
