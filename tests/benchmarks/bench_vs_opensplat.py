@@ -5,9 +5,10 @@ training views at the same size with their true cameras, the same initial points
 under `/usr/bin/time -v`, one after the other: seconds per iteration (the process's wall time over the iterations,
 loading and scoring included) and peak resident memory.
 
-OpenSplat's scores are not comparable: its CPU path projects the means with the principal point at the image centre
-and cuts each Gaussian at 3 standard deviations plus 2 pixels, so its .ply rendered by the project scores far below
-its own renders (27.6 dB against 20.4 dB on a held-out view, docs/performance.md); the row prints them as measured.
+OpenSplat's scores from its .ply are not its own: its CPU path projects the means with the principal point at the
+image centre and cuts each Gaussian at 3 standard deviations plus 2 pixels, so the project's renderer scores its .ply
+far below OpenSplat's own renders. The row prints them as measured; docs/performance.md has its own renders' scores
+(`--val --val-image V.png --val-render DIR`, one held-out view a run).
 
 OpenSplat is built outside the project's dependencies by tests/benchmarks/build_opensplat.sh. It trains at its own
 defaults otherwise (its SSIM weight, densification schedule and spherical-harmonics degree), with `--num-downscales 0`
