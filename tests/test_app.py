@@ -348,8 +348,15 @@ def test_errors_show_and_the_app_serves_on_a_second_request_waits_its_turn_and_s
 
         third = Page(served["url"])                                  # the queue (`--queue 1`) is full: told so
         try:
-            third.press("#lift")
-            third.wait_for("document.body.innerText.includes('currently busy')", 30)
+            deadline = time.monotonic() + 60
+            while True:             # a press before the page has wired its button (a loaded machine) is lost:
+                third.press("#lift")                                     # a person presses again
+                try:
+                    third.wait_for("document.body.innerText.includes('currently busy')", 10)
+                    break
+                except AssertionError:
+                    if time.monotonic() > deadline:
+                        raise AssertionError(third.evaluate("document.body.innerText")[-800:]) from None
             assert not third.note()
         finally:
             third.close()
