@@ -170,6 +170,16 @@ if njit is not None:
         G = np.exp(-half * (a * dx * dx + c * dy * dy) - b * dx * dy)
         return G, np.exp(-a * dx - half * a - b * dy)
 
+    @njit(inline="always")
+    def _next_exponential(G_next, ratio, shrink, limit, dx, dy, a, b, c, half):
+        """(exp(power) at this pixel, the next pixel's, the next ratio) along a row (`_row_start`); without an
+        ellipse (limit < 0) the exponent itself, and -1 where it is > 0 (the pixel is skipped)."""
+        G = G_next
+        if limit < 0.0:
+            power = -half * (a * dx * dx + c * dy * dy) - b * dx * dy
+            G = np.exp(power) if power <= 0.0 else -half - half
+        return G, G_next * ratio, ratio * shrink
+
     @njit(parallel=True, cache=True, fastmath=False)
     def _forward(means2d, conics, opacities, colors, depths, gauss, offsets, counts, order, width, height, tile,
                  tiles_x, xs, ys, k, ell, rgb, acc, depth, final_t, last):
@@ -204,17 +214,10 @@ if njit is not None:
                     dy = ys[py] - my
                     G_next, ratio = _row_start(xs[c0] - mx, dy, a, b, c, half)
                     for px in range(c0, c1):
-                        G = G_next
-                        G_next *= ratio
-                        ratio *= shrink
-                        if last[py, px] < count:             # saturated at an earlier entry
+                        G, G_next, ratio = _next_exponential(G_next, ratio, shrink, limit, xs[px] - mx, dy, a, b, c,
+                                                             half)
+                        if last[py, px] < count or G < 0.0:  # saturated at an earlier entry, or power > 0
                             continue
-                        if limit < 0.0:                      # no ellipse: the exponent itself, which may be > 0
-                            dx = xs[px] - mx
-                            power = -half * (a * dx * dx + c * dy * dy) - b * dx * dy
-                            if power > 0.0:
-                                continue
-                            G = np.exp(power)
                         alpha = min(a_max, op * G)
                         if alpha < a_min:
                             continue
@@ -274,17 +277,10 @@ if njit is not None:
                         dy = ys[py] - my
                         G_next, ratio = _row_start(xs[c0] - mx, dy, a, b, c, half)
                         for px in range(c0, c1):
-                            G = G_next
-                            G_next *= ratio
-                            ratio *= shrink
-                            if j >= last[py, px]:
-                                continue
                             dx = xs[px] - mx
-                            if limit < 0.0:
-                                power = -half * (a * dx * dx + c * dy * dy) - b * dx * dy
-                                if power > 0.0:
-                                    continue
-                                G = np.exp(power)
+                            G, G_next, ratio = _next_exponential(G_next, ratio, shrink, limit, dx, dy, a, b, c, half)
+                            if j >= last[py, px] or G < 0.0:
+                                continue
                             raw = op * G
                             alpha = min(a_max, raw)
                             if alpha < a_min:
