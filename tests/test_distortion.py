@@ -107,6 +107,59 @@ def test_offsets_at_several_stamps_are_those_at_each_stamp(anchored):
     assert (together["position"][1].abs().max() == 0) == anchored
 
 
+def plain_field(field, means, stamps):
+    """The field as its docstring states it, one plane and one head at a time: each plane's bilinear samples at the
+    points' normalised coordinates and the stamps, multiplied per scale, scales concatenated, the trunk, and each head
+    as its own module."""
+    import torch.nn.functional as F
+
+    S, N = len(stamps), len(means)
+    xyz = 2.0 * (means - field.aabb[0]) / (field.aabb[1] - field.aabb[0]) - 1.0
+    axis = {"x": xyz[None, :, 0].expand(S, N), "y": xyz[None, :, 1].expand(S, N), "z": xyz[None, :, 2].expand(S, N),
+            "t_i": stamps[:, :1].expand(S, N), "t_j": stamps[:, 1:].expand(S, N)}
+    scales = []
+    for grids in field.grids:
+        product = 1.0
+        for (a, b), grid in zip(field.planes, grids):
+            uv = torch.stack([axis[a], axis[b]], -1).reshape(1, S * N, 1, 2)
+            sampled = F.grid_sample(grid, uv, mode="bilinear", padding_mode="border", align_corners=True)
+            product = product * sampled.reshape(grid.shape[1], S, N)
+        scales.append(product)
+    h = field.trunk(torch.cat(scales).permute(1, 2, 0))
+    return {name: head(h) for name, head in field.heads.items()}
+
+
+@pytest.mark.parametrize("layout, multires", [("paper", (1, 2)), ("published", (1, 3))])
+def test_the_field_equals_its_planes_and_heads_taken_one_at_a_time(layout, multires):
+    """The grouped plane sampling and the heads run as two products against `plain_field`, in float64: offsets and
+    the gradients of the Gaussians, of every plane and of every layer. Stamp resolution 5 against spatial 4 x 1 or
+    4 x 3, so the published layout's t_i-t_j plane has a shape of its own."""
+    torch.manual_seed(3)
+    settings = DistortionFieldSettings(spatial_resolution=4, stamp_resolution=5, features=3, hidden=6,
+                                       multires=multires, layout=layout)
+    field = moved(DistortionField(settings, AABB), bias=True).double()
+    with torch.no_grad():
+        for grids in field.grids:
+            for g in grids:
+                g.add_(0.2 * torch.randn_like(g))            # stamp planes off 1 too
+    means = (torch.rand(40, 3, dtype=torch.float64) * 2.2 - 1.1 + torch.tensor([0.0, 0.0, 3.0])).requires_grad_()
+    stamps = torch.tensor([[0.7, -0.4], [-1.0, 0.5], [0.2, 0.9]], dtype=torch.float64)
+    runs = []
+    for run in (field, lambda m, t: plain_field(field, m, t)):
+        field.zero_grad()
+        means.grad = None
+        out = run(means, stamps)
+        weights = torch.Generator().manual_seed(4)
+        sum((out[k] * torch.randn(out[k].shape, generator=weights, dtype=torch.float64)).sum()
+            for k in ("position", "rotation", "log_scale")).backward()
+        runs.append([out[k].detach() for k in ("position", "rotation", "log_scale")] + [means.grad.clone()]
+                    + [p.grad.clone() for p in field.parameters()])
+    assert len(runs[0]) == 4 + len(list(field.parameters()))
+    for ours, plain in zip(*runs):
+        assert plain.abs().max() > 0
+        torch.testing.assert_close(ours, plain, rtol=1e-10, atol=1e-12)
+
+
 @pytest.mark.parametrize("anchored", [False, True])
 def test_the_field_in_checkpointed_chunks_gives_the_offsets_and_gradients_of_one_pass(anchored, monkeypatch):
     """Chunks of 7 Gaussians, each recomputed in the backward, against one chunk of all 50, in float64: the offsets,
@@ -120,8 +173,10 @@ def test_the_field_in_checkpointed_chunks_gives_the_offsets_and_gradients_of_one
     means = (torch.rand(50, 3, dtype=torch.float64) * 2 - 1 + torch.tensor([0.0, 0.0, 3.0])).requires_grad_(True)
     stamps = torch.tensor([[0.7, -0.4], [-1.0, 0.5], [0.2, 0.9]], dtype=torch.float64)
     runs = []
+    rows = (len(stamps) + anchored) * 3 * 8 * 8            # bytes of the heads' hidden layers at one Gaussian
     for chunk in (50, 7):
-        monkeypatch.setattr(distortion, "CHUNK", chunk)
+        monkeypatch.setattr(distortion, "CHUNK_BYTES", chunk * rows)
+        assert field.chunk_size(len(stamps) + anchored, 8) == chunk
         field.zero_grad()
         means.grad = None
         out = field(means, stamps)

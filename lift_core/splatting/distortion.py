@@ -6,24 +6,34 @@ three heads gives offsets of position, rotation (added to the quaternion) and lo
 (the product then ignores the stamp) and the heads' last layers at 0, so training starts at the canonical scene.
 Coordinates: xyz normalised to [-1, 1] by the box of the initial points; stamps are already in [-1, 1].
 
-The field runs on chunks of CHUNK Gaussians, each chunk's forward recomputed in the backward (activation
-checkpointing), so a training step holds the offsets and one chunk's activations, not the features, products and
-MLP layers of every Gaussian at every stamp: at the paper's scale (818k Gaussians, three stamps a step) those were
-about 13 GB (docs/performance.md, "The paper's scale on the CPU"). The features keep the planes' [features, points]
-layout while the planes' samples are multiplied, and are laid out point by point once, for the MLP.
+The field runs on chunks of Gaussians (`_Chunked`, activation checkpointing written out): the forward keeps no
+activations and writes each chunk's offsets into one tensor; the backward recomputes each chunk's forward and adds
+its gradients into one tensor per input. A training step so holds the offsets and one chunk's activations, not the
+features, products and MLP layers of every Gaussian at every stamp: at the paper's scale (818k Gaussians, three
+stamps a step) those were about 13 GB (docs/performance.md, "The paper's scale on the CPU"). Two rules keep glibc's
+allocator from mapping fresh pages or growing the resident set: a chunk's widest activation (the heads' hidden
+layers, one row per point and stamp) takes at most CHUNK_BYTES, since blocks over 32 MiB are mapped afresh and
+returned on every free (page faults: about 30 % of the field's time at the paper's settings); and nothing a chunk
+allocates outlives it, so the next chunk reuses its blocks (per-chunk outputs kept between the freed blocks pinned
+them, and the process grew by gigabytes a step).
+
+The planes of one scale that share a shape and their samples' count (the spatial ones; the stamp ones) are sampled
+in one `grid_sample` call, as a batch (its CPU kernels divide their work over the batch); the features keep that
+[planes, features, points] layout while the planes' samples are multiplied, and are laid out point by point once,
+for the MLP. The three heads run as two products: their first layers side by side, their last layers as one block
+diagonal (a product with three outputs reads its whole input as one with ten does).
 """
 
 from __future__ import annotations
 
 import torch
 import torch.nn.functional as F
-from torch.utils.checkpoint import checkpoint
 
 from lift_core.config import DistortionFieldSettings
 
-CHUNK = 1 << 15             # Gaussians per checkpointed chunk of the field (module docstring)
+CHUNK_BYTES = 24 << 20      # a checkpointed chunk's widest activation (module docstring)
+HEADS = (("position", 3), ("rotation", 4), ("log_scale", 3))
 
-AXES = ("x", "y", "z", "t_i", "t_j")
 SPATIAL_PLANES = (("x", "y"), ("x", "z"), ("y", "z"))
 STAMP_PLANES = (("x", "t_i"), ("y", "t_i"), ("z", "t_i"), ("x", "t_j"), ("y", "t_j"), ("z", "t_j"))
 
@@ -32,6 +42,10 @@ def plane_layout(layout: str) -> tuple[tuple[str, str], ...]:
     """The planes of a layout: the paper's 9, or the published code's 10 (with t_i-t_j)."""
     planes = SPATIAL_PLANES + STAMP_PLANES
     return planes + (("t_i", "t_j"),) if layout == "published" else planes
+
+
+def _on_stamp(a: str, b: str) -> bool:
+    return a.startswith("t") or b.startswith("t")
 
 
 def field_box(points: torch.Tensor) -> torch.Tensor:
@@ -55,7 +69,7 @@ class DistortionField(torch.nn.Module):
                 res = [settings.spatial_resolution * m if ax in ("x", "y", "z") else settings.stamp_resolution
                        for ax in (a, b)]
                 grid = torch.empty(1, settings.features, res[1], res[0])
-                if a.startswith("t") or b.startswith("t"):
+                if _on_stamp(a, b):
                     torch.nn.init.ones_(grid)
                 else:
                     torch.nn.init.uniform_(grid, 0.1, 0.5)
@@ -66,11 +80,23 @@ class DistortionField(torch.nn.Module):
         self.heads = torch.nn.ModuleDict({
             name: torch.nn.Sequential(torch.nn.Linear(settings.hidden, settings.hidden), torch.nn.ReLU(),
                                       torch.nn.Linear(settings.hidden, dim))
-            for name, dim in (("position", 3), ("rotation", 4), ("log_scale", 3))
+            for name, dim in HEADS
         })
         for head in self.heads.values():
             torch.nn.init.zeros_(head[-1].weight)
             torch.nn.init.zeros_(head[-1].bias)
+        # per scale: the planes sampled in one call (same grid shape, and all on a stamp axis or none), by index
+        self.groups = []
+        for grids in self.grids:
+            groups: dict[tuple, list[int]] = {}
+            for k, ((a, b), grid) in enumerate(zip(self.planes, grids)):
+                groups.setdefault((_on_stamp(a, b), tuple(grid.shape)), []).append(k)
+            self.groups.append(list(groups.values()))
+
+    def chunk_size(self, stamps: int, itemsize: int) -> int:
+        """Gaussians per checkpointed chunk at `stamps` stamps: the heads' hidden layers ([points x stamps, 3 x
+        hidden] of `itemsize` bytes) within CHUNK_BYTES."""
+        return max(1, CHUNK_BYTES // (stamps * len(HEADS) * self.settings.hidden * itemsize))
 
     def features(self, means: torch.Tensor, stamps: torch.Tensor) -> torch.Tensor:
         """K-Planes features of points means [N, 3] at one frame stamp [2] ([N, F * scales]) or at several [S, 2]
@@ -81,29 +107,39 @@ class DistortionField(torch.nn.Module):
 
     def _features(self, means: torch.Tensor, stamps: torch.Tensor) -> torch.Tensor:
         """Features [F * scales, S, N] of means [N, 3] at stamps [S, 2]: the spatial planes sampled once for all the
-        stamps, each plane's samples [F, S or 1, N] multiplied in that layout."""
+        stamps, each group of planes in one call, the samples [planes, F, S or 1, N] multiplied in that layout."""
         S, N = len(stamps), len(means)
         xyz = 2.0 * (means - self.aabb[0]) / (self.aabb[1] - self.aabb[0]).clamp_min(1e-8) - 1.0
-        coords = torch.cat([xyz.expand(S, N, 3), stamps[:, None].expand(S, N, 2)], -1)        # [S, N, 5]
+        axes = {"x": xyz[:, 0], "y": xyz[:, 1], "z": xyz[:, 2], "t_i": stamps[:, :1], "t_j": stamps[:, 1:]}
         out = []
-        for grids in self.grids:
+        for grids, groups in zip(self.grids, self.groups):
             f = 1.0
-            for (a, b), grid in zip(self.planes, grids):
-                on_stamp = a.startswith("t") or b.startswith("t")
-                uv = coords[:S if on_stamp else 1][..., [AXES.index(a), AXES.index(b)]].reshape(1, -1, 1, 2)
-                sampled = F.grid_sample(grid, uv, mode="bilinear", padding_mode="border", align_corners=True)
-                f = f * sampled.reshape(grid.shape[1], -1, N)                                    # [F, S or 1, N]
+            for group in groups:
+                rows = S if _on_stamp(*self.planes[group[0]]) else 1
+                uv = torch.stack([torch.stack([axes[a].expand(rows, N), axes[b].expand(rows, N)], -1)
+                                  for a, b in (self.planes[k] for k in group)])                 # [planes, rows, N, 2]
+                grid = torch.cat([grids[k] for k in group]) if len(group) > 1 else grids[group[0]]
+                sampled = F.grid_sample(grid, uv.reshape(len(group), rows * N, 1, 2), mode="bilinear",
+                                        padding_mode="border", align_corners=True)
+                sampled = sampled.reshape(len(group), grid.shape[1], rows, N)
+                for plane in sampled:
+                    f = f * plane                                                           # [F, S or 1, N]
             out.append(f.expand(-1, S, N))
         return torch.cat(out, 0)
 
-    def _offsets(self, means: torch.Tensor, stamps: torch.Tensor) -> tuple[torch.Tensor, ...]:
-        """(position, rotation, log_scale) offsets [S, N, 3 / 4 / 3] of means [N, 3] at stamps [S, 2]: the MLP on the
-        features laid out point by point (one copy of them; a points-major product runs about twice as fast as one
-        over the points axis on the CPU)."""
+    def _offsets(self, means: torch.Tensor, stamps: torch.Tensor) -> torch.Tensor:
+        """The offsets [S, N, 10] (position 3, rotation 4, log_scale 3) of means [N, 3] at stamps [S, 2]: the MLP on
+        the features laid out point by point (one copy of them; a points-major product runs about twice as fast as
+        one over the points axis on the CPU), the heads' first layers as one product and their last as another."""
         f = self._features(means, stamps)
         S, N = f.shape[1:]
-        h = self.trunk(f.permute(1, 2, 0).reshape(S * N, len(f)))
-        return tuple(head(h).reshape(S, N, -1) for head in self.heads.values())
+        linear, _ = self.trunk
+        h = F.linear(f.permute(1, 2, 0).reshape(S * N, len(f)), linear.weight, linear.bias).relu_()
+        heads = list(self.heads.values())
+        hidden = F.linear(h, torch.cat([head[0].weight for head in heads]),
+                          torch.cat([head[0].bias for head in heads])).relu_()
+        return F.linear(hidden, torch.block_diag(*(head[2].weight for head in heads)),
+                        torch.cat([head[2].bias for head in heads])).reshape(S, N, -1)
 
     def forward(self, means: torch.Tensor, stamps: torch.Tensor) -> dict[str, torch.Tensor]:
         """Offsets {"position", "rotation", "log_scale"} of Gaussians means [N, 3] at one frame stamp [2] ([N, 3],
@@ -113,13 +149,16 @@ class DistortionField(torch.nn.Module):
         anchored = self.settings.input_anchored
         if anchored:
             several = torch.cat([several, means.new_zeros(1, 2)])
-        keep = torch.is_grad_enabled()
-        parts = [checkpoint(self._offsets, chunk, several, use_reentrant=False) if keep else
-                 self._offsets(chunk, several) for chunk in means.split(CHUNK)]
-        offsets = {name: torch.cat([part[k] for part in parts], 1) if parts else means.new_zeros(len(several), 0, d)
-                   for k, (name, d) in enumerate((("position", 3), ("rotation", 4), ("log_scale", 3)))}
+        size = self.chunk_size(len(several), means.element_size())
+        if torch.is_grad_enabled():
+            if stamps.requires_grad:
+                raise ValueError("DistortionField: the stamps are data and get no gradient; pass stamps.detach()")
+            every = _Chunked.apply(self, size, means, several, *self.parameters())
+        else:
+            every = _chunked_offsets(self, size, means, several)
         if anchored:
-            offsets = {name: o[:-1] - o[-1:] for name, o in offsets.items()}
+            every = every[:-1] - every[-1:]
+        offsets = dict(zip((name for name, _ in HEADS), every.split([d for _, d in HEADS], -1)))
         return {name: o.reshape(*stamps.shape[:-1], *o.shape[1:]) for name, o in offsets.items()}
 
     def regularisers(self) -> dict[str, torch.Tensor]:
@@ -129,7 +168,7 @@ class DistortionField(torch.nn.Module):
         smooth = 0.0
         for grids in self.grids:
             for (a, b), grid in zip(self.planes, grids):
-                if a.startswith("t") or b.startswith("t"):
+                if _on_stamp(a, b):
                     # grid is [1, F, res(b), res(a)]: the stamp axis is b (dim 2) or, for t_i-t_j, both.
                     if b.startswith("t"):
                         smooth = smooth + (grid[:, :, 2:] - 2 * grid[:, :, 1:-1] + grid[:, :, :-2]).pow(2).mean()
@@ -145,3 +184,49 @@ def l_distort(offsets: dict[str, torch.Tensor]) -> torch.Tensor:
     """The paper's L_distort of the field's offsets at the input view's stamp (0, 0): pulled to zero (mean absolute
     value)."""
     return sum(o.abs().mean() for o in offsets.values())
+
+
+def _chunked_offsets(field: DistortionField, size: int, means: torch.Tensor, stamps: torch.Tensor) -> torch.Tensor:
+    """The offsets [S, N, 10] of `means` at `stamps`, `size` Gaussians at a time, written into one tensor."""
+    out = means.new_empty(len(stamps), len(means), sum(d for _, d in HEADS))
+    for start in range(0, len(means), size):
+        out[:, start:start + size] = field._offsets(means[start:start + size], stamps)
+    return out
+
+
+class _Chunked(torch.autograd.Function):
+    """(means, stamps, the field's parameters) -> offsets [S, N, 10], chunk by chunk (activation checkpointing):
+    the forward keeps no activations, the backward recomputes each chunk's forward and adds its gradients into one
+    tensor per input, chunk after chunk (the same sums in the same order for any thread count). Every block a chunk
+    allocates is freed before the next chunk starts, so the chunks reuse the allocator's blocks (module docstring);
+    the stamps get no gradient."""
+
+    @staticmethod
+    def forward(ctx, field, size, means, stamps, *parameters):
+        ctx.field, ctx.size = field, size
+        ctx.save_for_backward(means, stamps, *parameters)
+        return _chunked_offsets(field, size, means, stamps)
+
+    @staticmethod
+    def backward(ctx, grad):
+        means, stamps = ctx.saved_tensors[:2]
+        parameters = list(ctx.field.parameters())          # the ones _offsets reads (saved too, for autograd's checks)
+        wanted = [k for k, p in enumerate(parameters) if ctx.needs_input_grad[4 + k]]
+        d_means = torch.zeros_like(means) if ctx.needs_input_grad[2] else None
+        d_parameters = [torch.zeros_like(parameters[k]) for k in wanted]
+        for start in range(0, len(means), ctx.size):
+            with torch.enable_grad():
+                chunk = means[start:start + ctx.size].detach().requires_grad_(d_means is not None)
+                offsets = ctx.field._offsets(chunk, stamps)
+                inputs = ([chunk] if d_means is not None else []) + [parameters[k] for k in wanted]
+                grads = torch.autograd.grad(offsets, inputs, grad[:, start:start + ctx.size], allow_unused=True)
+            if d_means is not None:
+                d_means[start:start + ctx.size] = grads[0]
+                grads = grads[1:]
+            for total, g in zip(d_parameters, grads):
+                if g is not None:
+                    total += g
+        d_all = [None] * len(parameters)
+        for k, total in zip(wanted, d_parameters):
+            d_all[k] = total
+        return None, None, d_means, None, *d_all
