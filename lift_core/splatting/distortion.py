@@ -31,7 +31,7 @@ import torch.nn.functional as F
 
 from lift_core.config import DistortionFieldSettings
 
-CHUNK_BYTES = 24 << 20      # a checkpointed chunk's widest activation (module docstring)
+CHUNK_BYTES = 30 << 20      # a checkpointed chunk's widest activation, under glibc's 32 MiB (module docstring)
 HEADS = (("position", 3), ("rotation", 4), ("log_scale", 3))
 
 SPATIAL_PLANES = (("x", "y"), ("x", "z"), ("y", "z"))
@@ -102,44 +102,51 @@ class DistortionField(torch.nn.Module):
         """K-Planes features of points means [N, 3] at one frame stamp [2] ([N, F * scales]) or at several [S, 2]
         ([S, N, F * scales])."""
         single = stamps.dim() == 1
-        f = self._features(means, stamps.to(means.dtype).reshape(-1, 2)).permute(1, 2, 0)
+        f = self._features(self._weights(), means, stamps.to(means.dtype).reshape(-1, 2)).permute(1, 2, 0)
         return f[0] if single else f
 
-    def _features(self, means: torch.Tensor, stamps: torch.Tensor) -> torch.Tensor:
-        """Features [F * scales, S, N] of means [N, 3] at stamps [S, 2]: the spatial planes sampled once for all the
-        stamps, each group of planes in one call, the samples [planes, F, S or 1, N] multiplied in that layout."""
+    def _weights(self) -> list[torch.Tensor]:
+        """What the offsets read, laid out as they are read: each scale's groups of planes [planes, F, H, W] (scale
+        by scale), then the trunk's weight and bias, the heads' first layers side by side (weight, bias) and their
+        last layers as one block-diagonal layer (weight, bias). Built once a call of the field, from its parameters."""
+        planes = [torch.cat([grids[k] for k in group]) if len(group) > 1 else grids[group[0]]
+                  for grids, groups in zip(self.grids, self.groups) for group in groups]
+        heads = list(self.heads.values())
+        return planes + [self.trunk[0].weight, self.trunk[0].bias,
+                         torch.cat([head[0].weight for head in heads]), torch.cat([head[0].bias for head in heads]),
+                         torch.block_diag(*(head[2].weight for head in heads)),
+                         torch.cat([head[2].bias for head in heads])]
+
+    def _features(self, weights: list[torch.Tensor], means: torch.Tensor, stamps: torch.Tensor) -> torch.Tensor:
+        """Features [F * scales, S, N] of means [N, 3] at stamps [S, 2] from the planes of `weights` (`_weights`):
+        the spatial planes sampled once for all the stamps, each group of planes in one call, the samples [planes,
+        F, S or 1, N] multiplied in that layout."""
         S, N = len(stamps), len(means)
         xyz = 2.0 * (means - self.aabb[0]) / (self.aabb[1] - self.aabb[0]).clamp_min(1e-8) - 1.0
         axes = {"x": xyz[:, 0], "y": xyz[:, 1], "z": xyz[:, 2], "t_i": stamps[:, :1], "t_j": stamps[:, 1:]}
-        out = []
-        for grids, groups in zip(self.grids, self.groups):
+        out, planes = [], iter(weights)
+        for groups in self.groups:
             f = 1.0
-            for group in groups:
+            for group, grid in zip(groups, planes):
                 rows = S if _on_stamp(*self.planes[group[0]]) else 1
                 uv = torch.stack([torch.stack([axes[a].expand(rows, N), axes[b].expand(rows, N)], -1)
                                   for a, b in (self.planes[k] for k in group)])                 # [planes, rows, N, 2]
-                grid = torch.cat([grids[k] for k in group]) if len(group) > 1 else grids[group[0]]
                 sampled = F.grid_sample(grid, uv.reshape(len(group), rows * N, 1, 2), mode="bilinear",
                                         padding_mode="border", align_corners=True)
-                sampled = sampled.reshape(len(group), grid.shape[1], rows, N)
-                for plane in sampled:
+                for plane in sampled.reshape(len(group), grid.shape[1], rows, N):
                     f = f * plane                                                           # [F, S or 1, N]
             out.append(f.expand(-1, S, N))
         return torch.cat(out, 0)
 
-    def _offsets(self, means: torch.Tensor, stamps: torch.Tensor) -> torch.Tensor:
-        """The offsets [S, N, 10] (position 3, rotation 4, log_scale 3) of means [N, 3] at stamps [S, 2]: the MLP on
-        the features laid out point by point (one copy of them; a points-major product runs about twice as fast as
-        one over the points axis on the CPU), the heads' first layers as one product and their last as another."""
-        f = self._features(means, stamps)
+    def _offsets(self, weights: list[torch.Tensor], means: torch.Tensor, stamps: torch.Tensor) -> torch.Tensor:
+        """The offsets [S, N, 10] (position 3, rotation 4, log_scale 3) of means [N, 3] at stamps [S, 2] with
+        `weights` (`_weights`): the MLP on the features laid out point by point (one copy of them; a points-major
+        product runs about twice as fast as one over the points axis on the CPU), the heads as two products."""
+        f = self._features(weights, means, stamps)
         S, N = f.shape[1:]
-        linear, _ = self.trunk
-        h = F.linear(f.permute(1, 2, 0).reshape(S * N, len(f)), linear.weight, linear.bias).relu_()
-        heads = list(self.heads.values())
-        hidden = F.linear(h, torch.cat([head[0].weight for head in heads]),
-                          torch.cat([head[0].bias for head in heads])).relu_()
-        return F.linear(hidden, torch.block_diag(*(head[2].weight for head in heads)),
-                        torch.cat([head[2].bias for head in heads])).reshape(S, N, -1)
+        w0, b0, w1, b1, w2, b2 = weights[-6:]
+        h = F.linear(f.permute(1, 2, 0).reshape(S * N, len(f)), w0, b0).relu_()
+        return F.linear(F.linear(h, w1, b1).relu_(), w2, b2).reshape(S, N, -1)
 
     def forward(self, means: torch.Tensor, stamps: torch.Tensor) -> dict[str, torch.Tensor]:
         """Offsets {"position", "rotation", "log_scale"} of Gaussians means [N, 3] at one frame stamp [2] ([N, 3],
@@ -153,9 +160,9 @@ class DistortionField(torch.nn.Module):
         if torch.is_grad_enabled():
             if stamps.requires_grad:
                 raise ValueError("DistortionField: the stamps are data and get no gradient; pass stamps.detach()")
-            every = _Chunked.apply(self, size, means, several, *self.parameters())
+            every = _Chunked.apply(self, size, means, several, *self._weights())
         else:
-            every = _chunked_offsets(self, size, means, several)
+            every = _chunked_offsets(self, self._weights(), size, means, several)
         if anchored:
             every = every[:-1] - every[-1:]
         offsets = dict(zip((name for name, _ in HEADS), every.split([d for _, d in HEADS], -1)))
@@ -186,47 +193,45 @@ def l_distort(offsets: dict[str, torch.Tensor]) -> torch.Tensor:
     return sum(o.abs().mean() for o in offsets.values())
 
 
-def _chunked_offsets(field: DistortionField, size: int, means: torch.Tensor, stamps: torch.Tensor) -> torch.Tensor:
+def _chunked_offsets(field: DistortionField, weights: list[torch.Tensor], size: int, means: torch.Tensor,
+                     stamps: torch.Tensor) -> torch.Tensor:
     """The offsets [S, N, 10] of `means` at `stamps`, `size` Gaussians at a time, written into one tensor."""
     out = means.new_empty(len(stamps), len(means), sum(d for _, d in HEADS))
     for start in range(0, len(means), size):
-        out[:, start:start + size] = field._offsets(means[start:start + size], stamps)
+        out[:, start:start + size] = field._offsets(weights, means[start:start + size], stamps)
     return out
 
 
 class _Chunked(torch.autograd.Function):
-    """(means, stamps, the field's parameters) -> offsets [S, N, 10], chunk by chunk (activation checkpointing):
-    the forward keeps no activations, the backward recomputes each chunk's forward and adds its gradients into one
-    tensor per input, chunk after chunk (the same sums in the same order for any thread count). Every block a chunk
-    allocates is freed before the next chunk starts, so the chunks reuse the allocator's blocks (module docstring);
-    the stamps get no gradient."""
+    """(means, stamps, the field's weights as `_weights` lays them out) -> offsets [S, N, 10], chunk by chunk
+    (activation checkpointing): the forward keeps no activations, the backward recomputes each chunk's forward and
+    adds its gradients into one tensor per input, chunk after chunk (the same sums in the same order for any thread
+    count); autograd takes the weights' gradients back to the parameters once. Every block a chunk allocates is freed
+    before the next chunk starts, so the chunks reuse the allocator's blocks (module docstring); the stamps get no
+    gradient."""
 
     @staticmethod
-    def forward(ctx, field, size, means, stamps, *parameters):
+    def forward(ctx, field, size, means, stamps, *weights):
         ctx.field, ctx.size = field, size
-        ctx.save_for_backward(means, stamps, *parameters)
-        return _chunked_offsets(field, size, means, stamps)
+        ctx.save_for_backward(means, stamps, *weights)
+        return _chunked_offsets(field, list(weights), size, means, stamps)
 
     @staticmethod
     def backward(ctx, grad):
-        means, stamps = ctx.saved_tensors[:2]
-        parameters = list(ctx.field.parameters())          # the ones _offsets reads (saved too, for autograd's checks)
-        wanted = [k for k, p in enumerate(parameters) if ctx.needs_input_grad[4 + k]]
+        means, stamps, *weights = ctx.saved_tensors
+        wanted = [ctx.needs_input_grad[4 + k] for k in range(len(weights))]
+        leaves = [w.detach().requires_grad_(want) for w, want in zip(weights, wanted)]
         d_means = torch.zeros_like(means) if ctx.needs_input_grad[2] else None
-        d_parameters = [torch.zeros_like(parameters[k]) for k in wanted]
+        d_weights = [torch.zeros_like(w) if want else None for w, want in zip(weights, wanted)]
         for start in range(0, len(means), ctx.size):
             with torch.enable_grad():
                 chunk = means[start:start + ctx.size].detach().requires_grad_(d_means is not None)
-                offsets = ctx.field._offsets(chunk, stamps)
-                inputs = ([chunk] if d_means is not None else []) + [parameters[k] for k in wanted]
-                grads = torch.autograd.grad(offsets, inputs, grad[:, start:start + ctx.size], allow_unused=True)
+                offsets = ctx.field._offsets(leaves, chunk, stamps)
+                inputs = [chunk] * (d_means is not None) + [w for w, want in zip(leaves, wanted) if want]
+                grads = list(torch.autograd.grad(offsets, inputs, grad[:, start:start + ctx.size], allow_unused=True))
             if d_means is not None:
-                d_means[start:start + ctx.size] = grads[0]
-                grads = grads[1:]
-            for total, g in zip(d_parameters, grads):
+                d_means[start:start + ctx.size] = grads.pop(0)
+            for total, g in zip((t for t in d_weights if t is not None), grads):
                 if g is not None:
                     total += g
-        d_all = [None] * len(parameters)
-        for k, total in zip(wanted, d_parameters):
-            d_all[k] = total
-        return None, None, d_means, None, *d_all
+        return None, None, d_means, None, *d_weights
