@@ -203,3 +203,14 @@ def test_regularisers_are_named_and_vanish_on_constant_planes():
             for g in grids:
                 g.fill_(0.3)
     assert field.regularisers()["plane_tv"] == 0
+
+
+def test_stamps_that_need_a_gradient_are_refused_by_name():
+    """The chunked field gives the stamps no gradient, so stamps that ask for one are an error, not a silent zero."""
+    field = DistortionField(DistortionFieldSettings(spatial_resolution=4, stamp_resolution=5, features=3, hidden=6),
+                            AABB)
+    means = torch.rand(10, 3) + torch.tensor([0.0, 0.0, 3.0])
+    with pytest.raises(ValueError, match="stamps"):
+        field(means, torch.tensor([0.3, -0.2], requires_grad=True))
+    with torch.no_grad():
+        assert field(means, torch.tensor([0.3, -0.2], requires_grad=True))["position"].shape == (10, 3)
