@@ -336,12 +336,11 @@ _PREPARED_DONE = False
 def prepare_native() -> float | None:
     """Make the native kernels ready in this process, once, by rendering two Gaussians in float32 and in float64 (the
     compositing kernels compile for each), taking their gradients and finding a few points' nearest neighbours:
-    numba loads each kernel from its cache (`native.cache_dir()`) or,
-    where the cache holds none for this numba, Python and CPU, compiles it. Processes that share the cache take
-    turns (a lock file there): when several start at once on a fresh install, one compiles and the others wait and
-    load what it wrote, instead of each compiling the same kernels. Return the seconds that took when a kernel was
-    compiled; None when all came from the cache, on every later call (callers meanwhile wait for the first) and
-    without numba."""
+    numba loads each kernel from its cache (`native.cache_dir()`) or, where the cache holds none for this numba,
+    Python and CPU, compiles it. Processes that share the cache take turns (a lock file there): when several start
+    at once on a fresh install, one compiles and the others wait and load what it wrote, instead of each compiling
+    the same kernels. Return the seconds that took when a kernel was compiled; None when all came from the cache, on
+    every later call (callers meanwhile wait for the first) and without numba."""
     from lift_core.splatting import native
     from lift_core.splatting.gaussians import knn_compiled_here, knn_mean_distance
 

@@ -48,7 +48,8 @@ def main() -> None:
 
     step()
     times = [step() for _ in range(args.steps)]
-    print(json.dumps({"gaussians": args.n, "stamps": args.stamps, "preset": args.preset, "threads": torch.get_num_threads(),
+    print(json.dumps({"gaussians": args.n, "stamps": args.stamps, "preset": args.preset,
+                      "threads": torch.get_num_threads(),
                       "forward_s": round(min(t[0] for t in times), 2), "backward_s": round(min(t[1] for t in times), 2),
                       "step_s": round(min(sum(t) for t in times), 2),
                       "peak_rss_gib": round(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 2**20, 2)}))
